@@ -93,6 +93,22 @@ impl TestMcu {
         self.link.write(bytes).expect("pty write");
     }
 
+    /// The final advice for a trigger within `timeout`: the first advice that
+    /// is not a provisional (anytime) rules answer, with its arrival time, and
+    /// the provisional one if one came first.
+    pub fn final_advice(&mut self, timeout: Duration) -> Option<(Instant, Advice, Option<Advice>)> {
+        let end = Instant::now() + timeout;
+        let mut provisional = None;
+        while let Some((t, a)) = self.advice(end.saturating_duration_since(Instant::now())) {
+            if a.source == hybridnav_protocol::AdviceSource::Rules {
+                provisional = Some(a);
+            } else {
+                return Some((t, a, provisional));
+            }
+        }
+        None
+    }
+
     /// The next advice frame within `timeout`, with its arrival time.
     pub fn advice(&mut self, timeout: Duration) -> Option<(Instant, Advice)> {
         let end = Instant::now() + timeout;

@@ -10,6 +10,8 @@ fn every_committed_capture_replays_with_nothing_lost_and_every_trigger_answered(
     require_binaries();
     let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
     assert!(loadgen.is_file(), "{} missing: cargo build --workspace --bins", loadgen.display());
+    let model = root().join(hybridnav_config::Config::default().llm.model);
+    assert!(model.is_file(), "{} missing: make model", model.display());
     let dir = root().join("tests/captures");
     let mut captures: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
@@ -37,7 +39,11 @@ fn every_committed_capture_replays_with_nothing_lost_and_every_trigger_answered(
         assert_eq!(n("frames_ingested"), n("frames_sent"), "{}", cap.display());
         assert_eq!(n("unanswered_triggers"), 0);
         assert!(n("triggers_sent") >= 1);
-        assert_eq!(n("advice_received"), n("advice_llm") + n("advice_fallback"));
+        assert_eq!(n("advice_received"), n("advice_llm") + n("advice_fallback") + n("advice_rules"));
+        // The model answers: the default model is installed, so a replay that
+        // the fallback answered alone is a broken model, grammar or engine.
+        assert!(n("advice_llm") > 0, "{}: no advice from the model: {r}", cap.display());
+        assert_eq!(n("finals_missing"), 0, "{r}");
         assert!(r["budgets"].as_array().unwrap().iter().all(|b| b["ok"] == true), "{r}");
         assert_eq!(r["ok"], true);
         for path in ["trigger_to_advice", "ingress_hop", "controller_step"] {

@@ -86,10 +86,17 @@ fn telemetry_reaches_the_bus_with_none_lost_and_bad_frames_are_counted_by_kind()
     assert_eq!(c["bus_undelivered"], 0, "{c:?}");
 }
 
+/// With the model available and a generous deadline, the model (not the
+/// fallback) gives every situation's final answer; the anytime situations get
+/// the rules' provisional answer first. A broken grammar, engine or prompt
+/// makes the fallback answer and this test fail.
 #[test]
-fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame() {
+fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame_from_the_model() {
     let _x = exclusive();
-    let mut rig = Rig::start(base_config(), "situations", true);
+    let mut cfg = base_config();
+    cfg.prompt.deadline_ms = 5_000;
+    let anytime = cfg.llm.clone();
+    let mut rig = Rig::start(cfg, "situations", true);
     let bus = Bus::open("e2e-situations", &rig.services.config.bus).unwrap();
     let prompts = bus.prompt_subscriber().unwrap();
     rig.mcu.send(&hello());
@@ -102,12 +109,18 @@ fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame() {
             let situation = t.situation();
             let sent = Instant::now();
             rig.mcu.send(&Message::Trigger(t.clone()));
-            let (at, a) = rig
+            let (at, a, provisional) = rig
                 .mcu
-                .advice(Duration::from_secs(3))
+                .final_advice(Duration::from_secs(8))
                 .unwrap_or_else(|| panic!("no advice for {situation:?}\n{}", rig.services.log()));
             assert_eq!(a.trigger_id, id, "{situation:?}");
             assert_eq!(a.round, 0);
+            assert_eq!(a.source, AdviceSource::Llm, "{situation:?}: the model should answer\n{}", rig.services.log());
+            assert_eq!(provisional.is_some(), anytime.is_anytime(situation), "{situation:?}: {provisional:?}");
+            if let Some(p) = &provisional {
+                assert_eq!(p.trigger_id, id);
+                assert_ne!(p.advice_id, a.advice_id);
+            }
             // The shield's rule holds: the front reads 60 mm, so never forward first.
             assert_ne!(a.actions.first(), Some(&Action::Forward), "{situation:?}: {a:?}");
             match situation {
@@ -273,7 +286,7 @@ fn a_missing_or_corrupt_model_is_logged_and_the_fallback_keeps_answering() {
         let mut rig = Rig::start(cfg, "model", true);
         rig.mcu.send(&hello());
         rig.mcu.send(&trigger(7));
-        let (_, a) = rig.mcu.advice(Duration::from_secs(3)).expect("the fallback answers");
+        let (_, a, _) = rig.mcu.final_advice(Duration::from_secs(3)).expect("the fallback answers");
         assert_eq!(a.source, AdviceSource::Fallback);
         let log = rig.services.log();
         assert!(log.contains("model unavailable"), "{log}");

@@ -40,7 +40,7 @@ fn main() -> std::io::Result<()> {
     let b2 = [0.0, 0.2, 0.2, -1.0];
     let params: Vec<f32> = w1.iter().flatten().chain(&b1).chain(w2.iter().flatten()).chain(&b2).copied().collect();
     let mut buf = [0u8; 1024];
-    let n = write_blob("reactive-v1", &[9, 8, 4], &params, &mut buf).expect("valid shape");
+    let n = write_blob("reactive-v1", &[9, 8, 4], &params, 0, &mut buf).expect("valid shape");
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/blobs/dqn-reactive-v1.bin");
     std::fs::write(path, &buf[..n])?;
     println!("wrote {path} ({n} bytes)");

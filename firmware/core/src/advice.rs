@@ -59,6 +59,19 @@ pub struct ValidAdvice {
     pub speed: Option<f32>,
 }
 
+impl ValidAdvice {
+    /// Whether `other` asks the same (actions, TTL, Q adjustments, ε, α, speed),
+    /// whatever its ids: a final advice that confirms a provisional one.
+    pub fn same_content(&self, other: &ValidAdvice) -> bool {
+        self.actions == other.actions
+            && self.ttl_ms == other.ttl_ms
+            && self.q_adjust == other.q_adjust
+            && self.epsilon == other.epsilon
+            && self.alpha == other.alpha
+            && self.speed == other.speed
+    }
+}
+
 fn clamp_opt(v: Option<f32>, (lo, hi): (f32, f32)) -> Result<Option<f32>, Rejection> {
     match v {
         None => Ok(None),
@@ -110,7 +123,7 @@ pub enum Phase {
 /// An applied advice being followed until its outcome is sent.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ActiveAdvice {
-    /// Advice id.
+    /// Advice id (a confirming final advice takes over the provisional one's).
     pub advice_id: u32,
     /// Trigger id.
     pub trigger_id: u32,

@@ -205,7 +205,9 @@ pub struct AdviceConfig {
     /// Advice for a trigger older than this is ignored (corrections arrive a few
     /// seconds after their trigger). Default 8 s.
     pub max_age_ms: u32,
-    /// Longest TTL honoured. Default 3 s.
+    /// Longest TTL honoured, for actions and for parameter changes alike (an
+    /// advised ε, α or speed holds for its TTL, then the controller's own value
+    /// returns). Default 3 s.
     pub max_ttl_ms: u16,
     /// TTL used when an advice gives 0. Default 1 s.
     pub default_ttl_ms: u16,
@@ -222,6 +224,10 @@ pub struct AdviceConfig {
     pub alpha_range: (f32, f32),
     /// Allowed speed range (share of top speed).
     pub speed_range: (f32, f32),
+    /// How long after each trigger its consequences are measured and sent as a
+    /// Horizon frame (see [`crate::horizon`]). Default 3 s: the time a turn
+    /// needs to clear an obstacle and the robot to drive ~0.5 m past it.
+    pub horizon_ms: u16,
 }
 
 impl Default for AdviceConfig {
@@ -236,6 +242,7 @@ impl Default for AdviceConfig {
             epsilon_range: (0.01, 1.0),
             alpha_range: (0.01, 0.5),
             speed_range: (0.2, 1.0),
+            horizon_ms: 3_000,
         }
     }
 }

@@ -6,6 +6,23 @@
 //! two-slot queue for the next step. The loop never waits for the Pi: without
 //! advice the local policy simply keeps driving.
 //!
+//! ## Advice over time
+//!
+//! * **Parameters are lent, not given.** An advised ε, α or speed holds for
+//!   the advice's TTL (at most `advice.max_ttl_ms`), then the controller's own
+//!   value returns — the ε schedule, the configured α, the initial speed. An
+//!   episode end returns them too. [`Controller::epsilon`], [`Controller::alpha`]
+//!   and [`Controller::speed`] report the value in force.
+//! * **Anytime advice.** An advice of source `rules` is provisional: the
+//!   rule-based advisor answered at once, and a final advice for the same
+//!   trigger and round follows. A final advice with the same content confirms
+//!   it (the running advice continues under the final's id); one with other
+//!   content replaces it, but only while the provisional advice is still
+//!   being driven — a final advice that arrives after that is too late for
+//!   the situation it answers and is ignored (counted in `advice_ignored`).
+//! * **Horizons.** Every trigger opens a [`crate::horizon`] measurement whose
+//!   Horizon frame follows `advice.horizon_ms` later.
+//!
 //! ## Actions → motors
 //!
 //! Duty cycles (left, right) at speed scale 1, in [−1, 1]: Forward (1, 1);
@@ -30,21 +47,30 @@
 //! plus a 256-byte reserve; triggers, outcomes and heartbeats are always sent.
 //! The test `link_budget_holds_at_100_hz` measures the bytes per second.
 
-use crate::advice::{ActiveAdvice, Phase, Rejection, shield_allows, validate};
+use crate::advice::{ActiveAdvice, Phase, Rejection, ValidAdvice, shield_allows, validate};
 use crate::config::ControllerConfig;
 use crate::decision::{AgentSample, DecisionFunction, Observation};
 use crate::discretise::State;
 use crate::dqn::{Mlp, dqn_inputs};
+use crate::horizon::HorizonTracker;
 use crate::qlearning::{QTable, argmax, decay_epsilon, epsilon_greedy};
 use crate::reward::step_reward;
 use heapless::{Deque, Vec};
 use hybridnav_protocol::{
-    Action, Advice, Decoder, FIRMWARE_VERSION, Heartbeat, Hello, McuCounters, Message, N_ACTIONS, Outcome, Policy,
-    Situation, Telemetry, TelemetryFlags, Trigger, encode,
+    Action, Advice, AdviceSource, Decoder, FIRMWARE_VERSION, Heartbeat, Hello, HorizonEnd, McuCounters, Message,
+    N_ACTIONS, Outcome, Policy, Situation, Telemetry, TelemetryFlags, Trigger, encode,
 };
 
 /// Size of the per-step output frame buffer.
 pub const OUT_BUF: usize = 768;
+
+/// Horizons measured at once (triggers within `horizon_ms` of each other); a
+/// further trigger ends the oldest early.
+pub const MAX_HORIZONS: usize = 4;
+
+const LENT_EPSILON: usize = 0;
+const LENT_ALPHA: usize = 1;
+const LENT_SPEED: usize = 2;
 
 /// Why a sensor read produced no distance.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -133,6 +159,10 @@ pub struct StepEvents {
     pub trigger: Option<(u32, Situation)>,
     /// An advice was applied: its id.
     pub advice_applied: Option<u32>,
+    /// A final advice confirmed the provisional one being driven: its id.
+    pub advice_confirmed: Option<u32>,
+    /// A Horizon frame was sent.
+    pub horizon: bool,
     /// An advice was ignored (unknown trigger, invalid).
     pub advice_ignored: bool,
     /// The shield refused an advised action.
@@ -160,6 +190,7 @@ pub struct StepOutput<'c> {
     pub events: StepEvents,
 }
 
+#[derive(Clone)]
 struct SensorGuard {
     last_good: [u16; 3],
     fail_streak: [u8; 3],
@@ -167,6 +198,8 @@ struct SensorGuard {
 }
 
 /// The controller. `'a` is the lifetime of the DQN blob (flash on the MCU).
+/// `Clone` snapshots it whole (the simulator's counterfactual rollouts fork it).
+#[derive(Clone)]
 pub struct Controller<'a> {
     cfg: ControllerConfig,
     policy: PolicyKind<'a>,
@@ -175,11 +208,17 @@ pub struct Controller<'a> {
     epsilon: f32,
     alpha: f32,
     speed: f32,
+    /// Advised ε, α, speed with the step at which each expires.
+    lent: [Option<(f32, u64)>; 3],
     decision: DecisionFunction,
     rx: Decoder,
     pending: Deque<Advice, 2>,
     advice: Option<ActiveAdvice>,
+    /// A provisional (`rules`) advice awaiting its final one: its content and round.
+    provisional: Option<(ValidAdvice, u8)>,
     recent_triggers: Deque<(u32, u64), 8>,
+    horizons: Vec<HorizonTracker, MAX_HORIZONS>,
+    step_reward: f32,
     sensors: SensorGuard,
     counters: McuCounters,
     boot_id: u32,
@@ -219,11 +258,15 @@ impl<'a> Controller<'a> {
             epsilon: cfg.learning.epsilon_start,
             alpha: cfg.learning.alpha,
             speed: cfg.initial_speed.clamp(cfg.advice.speed_range.0, cfg.advice.speed_range.1),
+            lent: [None; 3],
             decision: DecisionFunction::new(cfg.decision),
             rx: Decoder::new(),
             pending: Deque::new(),
             advice: None,
+            provisional: None,
             recent_triggers: Deque::new(),
+            horizons: Vec::new(),
+            step_reward: 0.0,
             sensors: SensorGuard { last_good: [0; 3], fail_streak: [0; 3], seen: [false; 3] },
             counters: McuCounters::default(),
             boot_id,
@@ -277,26 +320,44 @@ impl<'a> Controller<'a> {
         }
     }
 
-    /// Current ε.
+    fn lent_or(&self, which: usize, own: f32) -> f32 {
+        self.lent[which].map_or(own, |(v, _)| v)
+    }
+
+    /// ε in force: an advised one while it lasts, else the controller's schedule.
     pub fn epsilon(&self) -> f32 {
+        self.lent_or(LENT_EPSILON, self.epsilon)
+    }
+
+    /// The controller's own ε (its per-episode schedule), whatever is advised.
+    pub fn own_epsilon(&self) -> f32 {
         self.epsilon
     }
 
-    /// Sets ε (e.g. 0 for a greedy evaluation).
+    /// Sets the controller's own ε (e.g. 0 for a greedy evaluation).
     pub fn set_epsilon(&mut self, e: f32) {
         if e.is_finite() {
             self.epsilon = e.clamp(0.0, 1.0);
         }
     }
 
-    /// Current α.
+    /// α in force.
     pub fn alpha(&self) -> f32 {
-        self.alpha
+        self.lent_or(LENT_ALPHA, self.alpha)
     }
 
-    /// Current speed scale.
+    /// Speed scale in force.
     pub fn speed(&self) -> f32 {
-        self.speed
+        self.lent_or(LENT_SPEED, self.speed)
+    }
+
+    /// Returns lent parameters whose TTL ran out by step `now`.
+    fn expire_lent(&mut self, now: u64) {
+        for l in &mut self.lent {
+            if l.is_some_and(|(_, until)| now >= until) {
+                *l = None;
+            }
+        }
     }
 
     /// Counters since boot.
@@ -441,38 +502,75 @@ impl<'a> Controller<'a> {
             let v = match checked {
                 Ok(v) => v,
                 Err(_) => {
-                    self.counters.advice_ignored = self.counters.advice_ignored.wrapping_add(1);
-                    ev.advice_ignored = true;
+                    self.count_ignored(ev);
                     continue;
                 }
             };
             self.decision.answered(v.trigger_id);
-            // A newer advice replaces the one being followed; that one is measured now.
-            self.finish_advice(false, now_us, ev);
-            for q in &v.q_adjust {
-                let cur = self.table.get(q.state, q.action);
-                self.table.set(q.state, q.action, cur + q.delta);
+            if a.source != AdviceSource::Rules
+                && let Some((prov, _)) =
+                    self.provisional.take_if(|(p, r)| p.trigger_id == v.trigger_id && *r == a.round)
+            {
+                let running = self
+                    .advice
+                    .as_ref()
+                    .is_some_and(|c| c.advice_id == prov.advice_id && c.phase(self.steps) == Phase::Active);
+                if !running {
+                    // The provisional advice is over: the situation this answers is gone.
+                    self.count_ignored(ev);
+                    continue;
+                }
+                if prov.same_content(&v) {
+                    if let Some(c) = self.advice.as_mut() {
+                        c.advice_id = v.advice_id;
+                    }
+                    self.horizon_advice(v.trigger_id, v.advice_id);
+                    ev.advice_confirmed = Some(v.advice_id);
+                    continue;
+                }
             }
-            if let Some(e) = v.epsilon {
-                self.epsilon = e;
-            }
-            if let Some(al) = v.alpha {
-                self.alpha = al;
-            }
-            if let Some(s) = v.speed {
-                self.speed = s;
-            }
-            self.advice = Some(ActiveAdvice::start(&v, self.steps, self.cfg.advice.tail_ms, self.mean_recent_reward()));
-            self.counters.advice_applied = self.counters.advice_applied.wrapping_add(1);
-            ev.advice_applied = Some(v.advice_id);
+            self.apply(v, a.source == AdviceSource::Rules, a.round, now_us, ev);
         }
+    }
+
+    fn count_ignored(&mut self, ev: &mut StepEvents) {
+        self.counters.advice_ignored = self.counters.advice_ignored.wrapping_add(1);
+        ev.advice_ignored = true;
+    }
+
+    fn horizon_advice(&mut self, trigger_id: u32, advice_id: u32) {
+        if let Some(h) = self.horizons.iter_mut().find(|h| h.trigger_id() == trigger_id) {
+            h.advice_applied(advice_id);
+        }
+    }
+
+    /// Applies a validated advice: it replaces the one being followed (which is
+    /// measured now), adjusts the table, lends parameters for its TTL.
+    fn apply(&mut self, v: ValidAdvice, provisional: bool, round: u8, now_us: u64, ev: &mut StepEvents) {
+        self.finish_advice(false, now_us, ev);
+        for q in &v.q_adjust {
+            let cur = self.table.get(q.state, q.action);
+            self.table.set(q.state, q.action, cur + q.delta);
+        }
+        let until = self.steps + u64::from(v.ttl_ms).div_ceil(10).max(1);
+        for (which, value) in [(LENT_EPSILON, v.epsilon), (LENT_ALPHA, v.alpha), (LENT_SPEED, v.speed)] {
+            if let Some(x) = value {
+                self.lent[which] = Some((x, until));
+            }
+        }
+        self.horizon_advice(v.trigger_id, v.advice_id);
+        self.advice = Some(ActiveAdvice::start(&v, self.steps, self.cfg.advice.tail_ms, self.mean_recent_reward()));
+        self.counters.advice_applied = self.counters.advice_applied.wrapping_add(1);
+        ev.advice_applied = Some(v.advice_id);
+        self.provisional = provisional.then_some((v, round));
     }
 
     fn local_choice(&mut self, s: State, distances_mm: [u16; 3], goal: Option<GoalFix>) -> (Action, bool) {
         match self.policy {
             PolicyKind::QLearning => {
                 self.q_row = self.table.row(s.id());
-                epsilon_greedy(&self.table, s.id(), self.epsilon, &mut self.rng)
+                let e = self.epsilon();
+                epsilon_greedy(&self.table, s.id(), e, &mut self.rng)
             }
             PolicyKind::Dqn(mlp) => {
                 let x = dqn_inputs(
@@ -490,7 +588,8 @@ impl<'a> Controller<'a> {
     /// Closes the running agent step with reward `r` (Q update, bookkeeping).
     fn close_agent_step(&mut self, r: f32, next: Option<u8>) {
         if let (Some((ps, pa)), PolicyKind::QLearning, true) = (self.prev, self.policy, self.cfg.learning.learn) {
-            let u = self.table.update(ps, pa, r, next, self.alpha, self.cfg.learning.gamma);
+            let alpha = self.alpha();
+            let u = self.table.update(ps, pa, r, next, alpha, self.cfg.learning.gamma);
             self.decision.observe_td(u.td_error);
         }
         if self.prev.is_some() {
@@ -523,6 +622,8 @@ impl<'a> Controller<'a> {
         }
 
         self.apply_pending(now_us, &mut ev);
+        self.expire_lent(self.steps);
+        self.step_reward = 0.0;
 
         let (action, motor, distances, state) = match self.sanitise(&readings.tof) {
             None => {
@@ -537,10 +638,11 @@ impl<'a> Controller<'a> {
             }
             Some(d) => {
                 let (action, state) = self.drive(d, readings.goal, now_us, &mut ev);
-                (action, MotorCommand::of(action, self.speed), d, state)
+                (action, MotorCommand::of(action, self.speed()), d, state)
             }
         };
         self.last_action = action;
+        self.observe_horizons(distances, &mut ev);
 
         if !ev.safe_stop {
             self.decide(distances, state, readings.goal, now_us, ev.agent_step, &mut ev);
@@ -563,7 +665,8 @@ impl<'a> Controller<'a> {
         };
         self.prev_goal_m = goal_m;
         let min_d = d.iter().copied().min().unwrap_or(0);
-        self.acc_reward += step_reward(&self.cfg.reward, progress, min_d);
+        self.step_reward = step_reward(&self.cfg.reward, progress, min_d);
+        self.acc_reward += self.step_reward;
         self.decision.observe_step(state.bands());
 
         let mut advised = self.advice.as_ref().and_then(|a| a.action_at(self.steps));
@@ -614,9 +717,9 @@ impl<'a> Controller<'a> {
             q: self.q_row,
             policy: self.policy(),
             table: &self.table,
-            epsilon: self.epsilon,
-            alpha: self.alpha,
-            speed: self.speed,
+            epsilon: self.epsilon(),
+            alpha: self.alpha(),
+            speed: self.speed(),
             agent_step,
         };
         let Some(context) = self.decision.evaluate(&o) else { return };
@@ -646,6 +749,29 @@ impl<'a> Controller<'a> {
             }
             let _ = self.recent_triggers.push_back((id, now_ms));
             ev.trigger = Some((id, situation));
+            if self.horizons.is_full() {
+                let oldest = self.horizons.remove(0);
+                let h = oldest.finish(self.steps, HorizonEnd::Elapsed, 0.0);
+                ev.horizon |= self.push_frame(&Message::Horizon(h));
+            }
+            let tracker =
+                HorizonTracker::start(id, situation, self.steps, self.cfg.advice.horizon_ms, self.prev_goal_m);
+            let _ = self.horizons.push(tracker);
+        }
+    }
+
+    /// Records this step in every open horizon and sends the ones that ended.
+    fn observe_horizons(&mut self, d: [u16; 3], ev: &mut StepEvents) {
+        let near = self.cfg.reward.near_miss_mm;
+        let mut i = 0;
+        while i < self.horizons.len() {
+            self.horizons[i].observe(d, self.step_reward, near, self.prev_goal_m);
+            if self.horizons[i].due(self.steps) {
+                let h = self.horizons.remove(i).finish(self.steps, HorizonEnd::Elapsed, 0.0);
+                ev.horizon |= self.push_frame(&Message::Horizon(h));
+            } else {
+                i += 1;
+            }
         }
     }
 
@@ -685,9 +811,9 @@ impl<'a> Controller<'a> {
             action,
             reward: self.last_reward,
             q: self.q_row,
-            epsilon: self.epsilon,
-            alpha: self.alpha,
-            speed: self.speed,
+            epsilon: self.epsilon(),
+            alpha: self.alpha(),
+            speed: self.speed(),
             episode: self.episode,
             step: self.episode_step,
             flags,
@@ -721,6 +847,18 @@ impl<'a> Controller<'a> {
         self.close_agent_step(r, next);
         let mut ev = StepEvents::default();
         self.finish_advice(false, now_us, &mut ev);
+        let horizon_end = match end {
+            EpisodeEnd::Goal => HorizonEnd::Goal,
+            EpisodeEnd::Collision => HorizonEnd::Collision,
+            EpisodeEnd::Timeout => HorizonEnd::Timeout,
+        };
+        while !self.horizons.is_empty() {
+            let h = self.horizons.remove(0).finish(self.steps, horizon_end, terminal);
+            self.push_frame(&Message::Horizon(h));
+        }
+        // Lent parameters and a provisional advice end with the episode.
+        self.lent = [None; 3];
+        self.provisional = None;
         if matches!(self.policy, PolicyKind::QLearning) && self.cfg.learning.learn {
             self.epsilon = decay_epsilon(self.epsilon, self.cfg.learning.epsilon_decay, self.cfg.learning.epsilon_min);
             self.table.episodes = self.table.episodes.wrapping_add(1);

@@ -69,6 +69,7 @@ struct Batch {
 }
 
 /// The decision function's state.
+#[derive(Clone)]
 pub struct DecisionFunction {
     cfg: DecisionConfig,
     last_fired_ms: [Option<u64>; 7],

@@ -16,7 +16,7 @@
 //!   0          4     magic "HNDQ"
 //!   4          2     format version, u16 LE (1)
 //!   6          1     L, number of layers (1..=4)
-//!   7          1     reserved, 0
+//!   7          1     flags: bit 0 = trained (written by `loadgen train-dqn`); other bits 0
 //!   8         16     name, ASCII, zero-padded
 //!  24     2(L+1)     widths, u16 LE: inputs (9), hidden…, outputs (4); each ≤ 64
 //!   …          …     per layer l: W_l (out×in f32 LE, row-major, W[o][i]) then b_l (out f32 LE)
@@ -38,9 +38,11 @@ pub const MAX_LAYERS: usize = 4;
 pub const DQN_FORMAT_VERSION: u16 = 1;
 const MAGIC: &[u8; 4] = b"HNDQ";
 const HEADER: usize = 24;
+/// Blob flag: the weights were trained (not set by hand).
+pub const FLAG_TRAINED: u8 = 1;
 
-/// The blob the firmware ships: a hand-set reactive network (see
-/// `examples/write_reactive_blob.rs`), a placeholder until a trained DQN lands.
+/// The hand-set reactive network (see `examples/write_reactive_blob.rs`): not
+/// trained, kept as the baseline a trained blob must beat.
 pub static DEFAULT_BLOB: &[u8] = include_bytes!("../blobs/dqn-reactive-v1.bin");
 
 /// Why a blob was rejected.
@@ -58,6 +60,8 @@ pub enum BlobError {
     Crc,
     /// A weight is NaN or infinite.
     NotFinite,
+    /// Flag bits this firmware does not know.
+    Flags(u8),
 }
 
 impl core::fmt::Display for BlobError {
@@ -69,6 +73,7 @@ impl core::fmt::Display for BlobError {
             BlobError::Shape => f.write_str("DQN blob shape is not 9 inputs → ≤64-wide layers → 4 outputs"),
             BlobError::Crc => f.write_str("DQN blob CRC mismatch"),
             BlobError::NotFinite => f.write_str("DQN blob holds a NaN or infinite weight"),
+            BlobError::Flags(v) => write!(f, "DQN blob has unknown flag bits {v:#04x}"),
         }
     }
 }
@@ -81,6 +86,7 @@ pub struct Mlp<'a> {
     layers: usize,
     name: [u8; 16],
     crc: u32,
+    flags: u8,
 }
 
 fn params_of(widths: &[usize]) -> usize {
@@ -101,6 +107,10 @@ impl<'a> Mlp<'a> {
             return Err(BlobError::Version(version));
         }
         let layers = blob[6] as usize;
+        let flags = blob[7];
+        if flags & !FLAG_TRAINED != 0 {
+            return Err(BlobError::Flags(flags));
+        }
         if layers == 0 || layers > MAX_LAYERS {
             return Err(BlobError::Shape);
         }
@@ -133,13 +143,19 @@ impl<'a> Mlp<'a> {
         }
         let mut name = [0u8; 16];
         name.copy_from_slice(&blob[8..24]);
-        Ok(Mlp { weights, widths, layers, name, crc })
+        Ok(Mlp { weights, widths, layers, name, crc, flags })
     }
 
     /// The blob's name (up to 16 ASCII bytes).
     pub fn name(&self) -> &str {
         let end = self.name.iter().position(|b| *b == 0).unwrap_or(16);
         core::str::from_utf8(&self.name[..end]).unwrap_or("?")
+    }
+
+    /// Whether the blob says its weights were trained (flag bit 0), read from
+    /// its header — never assumed.
+    pub fn trained(&self) -> bool {
+        self.flags & FLAG_TRAINED != 0
     }
 
     /// The blob's CRC, which identifies it in reports.
@@ -242,9 +258,10 @@ pub fn dqn_inputs(
 }
 
 /// Writes a blob from its parts (tools and tests; the MCU only reads blobs).
-/// `params` holds each layer's W (row-major) then b. Returns the blob length, or
-/// `None` when the shape is invalid or `out` is too small.
-pub fn write_blob(name: &str, widths: &[usize], params: &[f32], out: &mut [u8]) -> Option<usize> {
+/// `params` holds each layer's W (row-major) then b; `flags` e.g.
+/// [`FLAG_TRAINED`]. Returns the blob length, or `None` when the shape is
+/// invalid or `out` is too small.
+pub fn write_blob(name: &str, widths: &[usize], params: &[f32], flags: u8, out: &mut [u8]) -> Option<usize> {
     let layers = widths.len().checked_sub(1)?;
     if layers == 0 || layers > MAX_LAYERS || params.len() != params_of(widths) {
         return None;
@@ -257,6 +274,7 @@ pub fn write_blob(name: &str, widths: &[usize], params: &[f32], out: &mut [u8]) 
     out[0..4].copy_from_slice(MAGIC);
     out[4..6].copy_from_slice(&DQN_FORMAT_VERSION.to_le_bytes());
     out[6] = layers as u8;
+    out[7] = flags;
     out[8..8 + name.len()].copy_from_slice(name.as_bytes());
     let mut at = HEADER;
     for w in widths {
@@ -296,7 +314,7 @@ mod tests {
             // b2
             0.0, 0.0, 0.5, 0.25,
         ];
-        write_blob("test-9-2-4", &[9, 2, 4], &params, buf).unwrap()
+        write_blob("test-9-2-4", &[9, 2, 4], &params, 0, buf).unwrap()
     }
 
     fn close(a: [f32; 4], b: [f32; 4]) -> bool {
@@ -350,12 +368,12 @@ mod tests {
         bad[4] = 9;
         assert_eq!(Mlp::from_blob(&bad[..n]).err(), Some(BlobError::Version(9)));
         let mut wrong_shape = [0u8; 256];
-        let m = write_blob("x", &[8, 4], &[0.0; 36], &mut wrong_shape).unwrap();
+        let m = write_blob("x", &[8, 4], &[0.0; 36], 0, &mut wrong_shape).unwrap();
         assert_eq!(Mlp::from_blob(&wrong_shape[..m]).err(), Some(BlobError::Shape));
         let mut nan = [0u8; 256];
         let mut p = [0.0f32; 40];
         p[3] = f32::NAN;
-        let m = write_blob("nan", &[9, 4], &p, &mut nan).unwrap();
+        let m = write_blob("nan", &[9, 4], &p, 0, &mut nan).unwrap();
         assert_eq!(Mlp::from_blob(&nan[..m]).err(), Some(BlobError::NotFinite));
     }
 

@@ -18,6 +18,7 @@
 //! | [`reward`] | the reward function |
 //! | [`decision`] | the seven trigger situations, cooldowns, deadlock detection |
 //! | [`advice`] | validation, the shield, outcome measurement |
+//! | [`horizon`] | what happened in the seconds after a trigger, and the advice labels |
 //! | [`controller`] | the loop, telemetry and the link budget |
 //! | [`scenario`] | the deterministic test script shared by the host and QEMU |
 //!
@@ -32,6 +33,7 @@ pub mod controller;
 pub mod decision;
 pub mod discretise;
 pub mod dqn;
+pub mod horizon;
 pub mod qlearning;
 pub mod reward;
 /// A deterministic synthetic sensor/UART script that the host and the QEMU build run

@@ -256,6 +256,8 @@ pub struct PhaseReport {
     pub outcomes: u32,
     /// Outcome frames with `refused` set.
     pub refused_outcomes: u32,
+    /// Horizon frames decoded from the output.
+    pub horizons: u32,
     /// Telemetry frames decoded from the output.
     pub telemetry: u32,
     /// Hello frames decoded from the output.
@@ -312,7 +314,7 @@ pub struct Report {
 }
 
 /// Number of entries of [`Report::checks`].
-pub const N_CHECKS: usize = 31;
+pub const N_CHECKS: usize = 32;
 
 impl Report {
     /// Every assertion of the scenario: (name, passed).
@@ -333,6 +335,7 @@ impl Report {
             ("q:advice_applied", q.advice_applied >= 5),
             ("q:shield_refused", q.shield_refused >= 1 && q.refused_outcomes >= 1),
             ("q:outcomes_sent", q.outcomes >= 3),
+            ("q:horizons_sent", q.horizons >= 3),
             ("q:safe_stop_on_sensor_failure", q.fault_safe_stops >= 3 && q.other_safe_stops == 0),
             ("q:sensor_faults_counted", q.counters.sensor_faults >= 20),
             ("q:garbage_counted", q.garbage_rx_errors >= 10 && q.garbage_bytes > 10_000),
@@ -796,6 +799,7 @@ impl Sim {
                     self.rep.outcomes += 1;
                     self.rep.refused_outcomes += u32::from(o.refused);
                 }
+                Ok(Message::Horizon(_)) => self.rep.horizons += 1,
                 Ok(Message::Advice(_)) => self.rep.unexpected_output += 1,
                 Err(_) => self.rep.bad_output_frames += 1,
             }

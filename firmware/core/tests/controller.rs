@@ -301,3 +301,128 @@ fn telemetry_carries_the_state() {
     assert_eq!(t.step, 5);
     assert_eq!(t.epsilon, 1.0);
 }
+
+fn advice_msg(advice_id: u32, trigger_id: u32, source: AdviceSource, actions: &[Action], ttl_ms: u16) -> Advice {
+    Advice {
+        advice_id,
+        trigger_id,
+        round: 0,
+        source,
+        actions: HVec::from_slice(actions).unwrap(),
+        ttl_ms,
+        ..Advice::default()
+    }
+}
+
+fn horizons(msgs: &[Message]) -> Vec<Horizon> {
+    msgs.iter()
+        .filter_map(|m| match m {
+            Message::Horizon(h) => Some(h.clone()),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn parameter_advice_is_lent_for_its_ttl_and_returned_at_episode_end() {
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 11);
+    c.set_epsilon(0.4);
+    let (id, t) = run_until_trigger(&mut c, [60, 2000, 2000], 0);
+    let a = Advice {
+        epsilon: Some(0.9),
+        speed: Some(0.5),
+        alpha: Some(0.3),
+        ..advice_msg(7, id, AdviceSource::Llm, &[], 500)
+    };
+    c.receive(&wire(&Message::Advice(a)));
+    let (applied, motor) = {
+        let out = c.step(&readings(OPEN, 5.0), t + 10_000);
+        (out.events.advice_applied, out.motor)
+    };
+    assert_eq!(applied, Some(7));
+    assert_eq!((c.epsilon(), c.speed(), c.alpha()), (0.9, 0.5, 0.3));
+    assert_eq!(c.own_epsilon(), 0.4, "the schedule's own value is kept");
+    // The motors run at the lent speed while it lasts.
+    assert!(motor.left <= 0.5 && motor.right <= 0.5, "{motor:?}");
+    // 500 ms = 50 steps: lent through step 49, returned at step 50.
+    for k in 2..=50u64 {
+        c.step(&readings(OPEN, 5.0), t + k * 10_000);
+    }
+    assert_eq!((c.epsilon(), c.speed(), c.alpha()), (0.9, 0.5, 0.3));
+    c.step(&readings(OPEN, 5.0), t + 51 * 10_000);
+    assert_eq!((c.epsilon(), c.speed(), c.alpha()), (0.4, 1.0, 0.1), "restored after the TTL");
+    // Lent again, then the episode ends before the TTL: restored, and ε decays from its own value.
+    let (id2, t2) = run_until_trigger(&mut c, [60, 2000, 2000], t + 3_000_000);
+    let a = Advice { epsilon: Some(0.9), speed: Some(0.3), ..advice_msg(8, id2, AdviceSource::Llm, &[], 3000) };
+    c.receive(&wire(&Message::Advice(a)));
+    c.step(&readings(OPEN, 5.0), t2 + 10_000);
+    assert_eq!((c.epsilon(), c.speed()), (0.9, 0.3));
+    c.end_episode(EpisodeEnd::Timeout, t2 + 20_000);
+    assert!((c.epsilon() - 0.4 * 0.995).abs() < 1e-6, "{}", c.epsilon());
+    assert_eq!(c.speed(), 1.0);
+}
+
+#[test]
+fn a_final_advice_confirms_or_replaces_the_provisional_one_while_it_is_driven() {
+    let close_front = [60, 2000, 2000];
+    // Confirmation: the same content under a new id keeps the running advice.
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
+    let (id, t) = run_until_trigger(&mut c, close_front, 0);
+    c.receive(&wire(&Message::Advice(advice_msg(1, id, AdviceSource::Rules, &[Action::Left], 400))));
+    assert_eq!(c.step(&readings(OPEN, 5.0), t + 10_000).events.advice_applied, Some(1));
+    for k in 2..10u64 {
+        c.step(&readings(OPEN, 5.0), t + k * 10_000);
+    }
+    c.receive(&wire(&Message::Advice(advice_msg(2, id, AdviceSource::Llm, &[Action::Left], 400))));
+    let out = c.step(&readings(OPEN, 5.0), t + 10 * 10_000);
+    assert_eq!((out.events.advice_confirmed, out.events.advice_applied), (Some(2), None));
+    assert!(outcomes(&decode(out.frames)).is_empty(), "nothing was replaced");
+    assert_eq!(out.action, Action::Left);
+    assert_eq!(c.active_advice().map(|a| a.advice_id), Some(2));
+    let mut hz = Vec::new();
+    for k in 11..=400u64 {
+        hz.extend(horizons(&decode(c.step(&readings(OPEN, 5.0), t + k * 10_000).frames)));
+    }
+    assert_eq!(hz.len(), 1, "one horizon per trigger");
+    assert_eq!((hz[0].trigger_id, hz[0].advice_id, hz[0].situation), (id, 2, Situation::HighRiskAvoidance));
+    assert_eq!(hz[0].elapsed_ms, 3000);
+
+    // Replacement while driven: other content takes over at once.
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
+    let (id, t) = run_until_trigger(&mut c, close_front, 0);
+    c.receive(&wire(&Message::Advice(advice_msg(1, id, AdviceSource::Rules, &[Action::Left], 400))));
+    c.step(&readings(OPEN, 5.0), t + 10_000);
+    c.receive(&wire(&Message::Advice(advice_msg(2, id, AdviceSource::Llm, &[Action::Right], 400))));
+    let out = c.step(&readings(OPEN, 5.0), t + 20_000);
+    assert_eq!(out.events.advice_applied, Some(2));
+    assert_eq!(out.action, Action::Right);
+    assert_eq!(outcomes(&decode(out.frames)).iter().map(|o| o.advice_id).collect::<Vec<_>>(), vec![1]);
+
+    // Too late: the provisional advice is no longer driven, so the final is ignored.
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
+    let (id, t) = run_until_trigger(&mut c, close_front, 0);
+    c.receive(&wire(&Message::Advice(advice_msg(1, id, AdviceSource::Rules, &[Action::Left], 100))));
+    for k in 1..=20u64 {
+        c.step(&readings(OPEN, 5.0), t + k * 10_000);
+    }
+    c.receive(&wire(&Message::Advice(advice_msg(2, id, AdviceSource::Llm, &[Action::Right], 400))));
+    let out = c.step(&readings(OPEN, 5.0), t + 21 * 10_000);
+    assert!(out.events.advice_ignored && out.events.advice_applied.is_none());
+    assert!(c.active_advice().is_none_or(|a| a.advice_id == 1));
+}
+
+#[test]
+fn an_episode_end_closes_every_horizon_with_its_end_and_terminal_reward() {
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
+    let (id, t) = run_until_trigger(&mut c, [60, 2000, 2000], 0);
+    for k in 1..=50u64 {
+        c.step(&readings([60, 2000, 2000], 5.0 + 0.001 * k as f32), t + k * 10_000);
+    }
+    let hz = horizons(&decode(c.end_episode(EpisodeEnd::Collision, t + 51 * 10_000)));
+    assert_eq!(hz.len(), 1);
+    let h = &hz[0];
+    assert_eq!((h.trigger_id, h.advice_id, h.end, h.elapsed_ms), (id, 0, HorizonEnd::Collision, 500));
+    assert_eq!(h.progress_mm, -50);
+    assert!(h.reward < -10.0, "{}", h.reward);
+    assert!(!hybridnav_firmware::horizon::label(h, &Default::default()));
+}

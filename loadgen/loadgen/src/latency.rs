@@ -2,7 +2,8 @@
 //!
 //! | path | from | to |
 //! |---|---|---|
-//! | `trigger_to_advice` | a Trigger frame written to the serial port | the Advice frame answering it read back |
+//! | `trigger_to_advice` | a Trigger frame written to the serial port | the first Advice frame answering it read back (with anytime advice: the rules' provisional one) |
+//! | `trigger_to_final` | the same | the final Advice that follows a provisional one (the model's, or the rules' again) |
 //! | `ingress_hop` | an MCU frame written to the serial port | its sample received from the bus (serial-ingress decoded and published it) |
 //! | `controller_step` | `Controller::step` called | it returned (the firmware core on this host) |
 //!
@@ -44,10 +45,10 @@ impl Default for Latencies {
 }
 
 impl Latencies {
-    /// Empty histograms for the three paths.
+    /// Empty histograms for the four paths.
     pub fn new() -> Latencies {
         let mut hists = BTreeMap::new();
-        for p in ["trigger_to_advice", "ingress_hop", "controller_step"] {
+        for p in ["trigger_to_advice", "trigger_to_final", "ingress_hop", "controller_step"] {
             if let Ok(h) = Histogram::<u64>::new(3) {
                 hists.insert(p, h);
             }

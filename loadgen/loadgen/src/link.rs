@@ -5,20 +5,27 @@
 //! Without `--realtime` the world runs as fast as it can, yet an advice must
 //! take effect in simulated time exactly as long after its trigger as it took
 //! in wall time. Every frame that asks for an answer opens a *pending window*:
-//! a Trigger (answered by round-0 advice) and an Outcome of an ineffective
-//! advice while correction rounds remain (answered by a correction). While a
+//! a Trigger (answered by round-0 advice) and a Horizon whose label condemns
+//! an advice the evaluator corrects, while correction rounds remain
+//! (answered by a correction; `hybridnav_advice::wants_correction`). While a
 //! window is open the simulation may not run past `T + (now − W)` — the trigger's
 //! simulated time `T` plus the wall time elapsed since it was written at `W` —
 //! so it waits when it gets there. When the advice arrives, `L = arrival − W`,
 //! and it is handed to the controller at simulated time `T + L`. A window
 //! closes without an answer after `window` of wall time (the advice, if it
 //! still comes, is applied at once and counted `late`).
+//!
+//! **Anytime advice.** A provisional advice (source `rules`) answers the window
+//! and opens a second one for the same trigger and round, which the final
+//! advice answers: both are charged from the trigger (`trigger_to_advice` for
+//! the first answer, `trigger_to_final` for the final one), and neither is late.
 
+use crate::decisions::Decisions;
 use crate::latency::Latencies;
 use anyhow::Context;
 use hybridnav_capture::{CaptureWriter, Direction};
 use hybridnav_harness::Link;
-use hybridnav_protocol::{Decoder, Message};
+use hybridnav_protocol::{AdviceSource, Decoder, Message};
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -73,6 +80,8 @@ struct Pending {
     round: u8,
     sim_us: u64,
     wall: Instant,
+    /// A provisional advice came; the final one is awaited.
+    awaiting_final: bool,
 }
 
 /// What crossed the link.
@@ -88,6 +97,8 @@ pub struct LinkStats {
     pub llm: u64,
     /// Of which from the fallback.
     pub fallback: u64,
+    /// Of which provisional rules answers (anytime advice).
+    pub rules: u64,
     /// Of which corrections.
     pub corrections: u64,
     /// Advice that arrived after its window closed (or matched nothing).
@@ -111,6 +122,8 @@ pub struct McuLink {
     garbage: Option<(oorandom::Rand32, f64, f64)>,
     /// Counters.
     pub stats: LinkStats,
+    /// What became of every trigger.
+    pub decisions: Decisions,
 }
 
 impl McuLink {
@@ -129,6 +142,7 @@ impl McuLink {
             realtime,
             garbage,
             stats: LinkStats::default(),
+            decisions: Decisions::default(),
         }
     }
 
@@ -140,12 +154,20 @@ impl McuLink {
             match decode(f) {
                 Some(Message::Trigger(t)) => {
                     self.stats.triggers += 1;
-                    self.pending.push(Pending { trigger_id: t.id, round: 0, sim_us, wall: Instant::now() });
+                    self.decisions.trigger(&t, sim_us);
+                    self.pending.push(Pending {
+                        trigger_id: t.id,
+                        round: 0,
+                        sim_us,
+                        wall: Instant::now(),
+                        awaiting_final: false,
+                    });
                 }
-                Some(Message::Outcome(o)) => {
-                    let effective = o.reward_after > o.reward_before && !o.refused;
-                    if let Some((trigger, round)) = self.advice_rounds.get(&o.advice_id).copied()
-                        && !effective
+                Some(Message::Horizon(h)) => {
+                    self.decisions.horizon(&h);
+                    let good = hybridnav_firmware::horizon::label(&h, &Default::default());
+                    if let Some((trigger, round)) = self.advice_rounds.get(&h.advice_id).copied()
+                        && hybridnav_advice::wants_correction(h.situation, good)
                         && round < self.max_rounds
                     {
                         self.pending.push(Pending {
@@ -153,6 +175,7 @@ impl McuLink {
                             round: round + 1,
                             sim_us,
                             wall: Instant::now(),
+                            awaiting_final: false,
                         });
                     }
                 }
@@ -192,13 +215,16 @@ impl McuLink {
                 .collect();
             for a in advice {
                 self.stats.advice += 1;
+                let provisional = a.source == AdviceSource::Rules;
+                self.decisions.advice(&a);
                 match a.source {
-                    hybridnav_protocol::AdviceSource::Fallback => self.stats.fallback += 1,
-                    hybridnav_protocol::AdviceSource::Correction => {
+                    AdviceSource::Fallback => self.stats.fallback += 1,
+                    AdviceSource::Correction => {
                         self.stats.llm += 1;
                         self.stats.corrections += 1;
                     }
-                    hybridnav_protocol::AdviceSource::Llm => self.stats.llm += 1,
+                    AdviceSource::Llm => self.stats.llm += 1,
+                    AdviceSource::Rules => self.stats.rules += 1,
                 }
                 self.advice_rounds.insert(a.advice_id, (a.trigger_id, a.round));
                 let matched = self.pending.iter().position(|p| p.trigger_id == a.trigger_id && p.round == a.round);
@@ -207,9 +233,13 @@ impl McuLink {
                         let p = self.pending.remove(i);
                         let l = at.saturating_duration_since(p.wall);
                         if p.round == 0 {
-                            lat.record("trigger_to_advice", l);
+                            lat.record(if p.awaiting_final { "trigger_to_final" } else { "trigger_to_advice" }, l);
                         }
-                        if self.realtime { sim_us } else { p.sim_us + l.as_micros() as u64 }
+                        let due = if self.realtime { sim_us } else { p.sim_us + l.as_micros() as u64 };
+                        if provisional && !p.awaiting_final {
+                            self.pending.push(Pending { awaiting_final: true, ..p });
+                        }
+                        due
                     }
                     None => {
                         self.stats.late += 1;

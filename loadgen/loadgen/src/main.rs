@@ -10,10 +10,12 @@
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
 
+mod decisions;
 mod demo;
 mod experiment;
 mod latency;
 mod link;
+mod oracle;
 mod plot;
 mod replay;
 mod sim;
@@ -129,6 +131,20 @@ struct SimArgs {
     /// Show a progress bar.
     #[arg(long)]
     progress: bool,
+    /// Label every trigger with counterfactual rollouts of every candidate answer
+    /// (the advice oracle; docs/experiment.md). Needs an -llm method.
+    #[arg(long)]
+    oracle: bool,
+    /// Oracle: when a candidate reaches the controller after its trigger, ms.
+    #[arg(long, default_value_t = 10)]
+    oracle_delay_ms: u64,
+    /// Oracle: candidates within this much horizon return of the best are acceptable.
+    #[arg(long, default_value_t = 0.1)]
+    oracle_tolerance: f32,
+    /// Write one JSON line per trigger here: situation, the rules' / model's /
+    /// driven answers, horizon label and, with --oracle, every candidate's score.
+    #[arg(long)]
+    decisions: Option<PathBuf>,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -202,6 +218,21 @@ fn write_json(path: &Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
     std::fs::write(path, text + "\n").with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Writes one JSON object per line.
+pub(crate) fn write_jsonl<T: serde::Serialize>(path: &Path, rows: &[T]) -> anyhow::Result<()> {
+    use std::io::Write;
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let f = std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(f);
+    for r in rows {
+        serde_json::to_writer(&mut w, r)?;
+        w.write_all(b"\n")?;
+    }
+    w.flush().with_context(|| format!("cannot write {}", path.display()))
+}
+
 fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
     let (start, goal) = start_goal(&a.map, a.start, a.goal)?;
     let (dir, _keep) = work_dir(a.work_dir.clone())?;
@@ -226,10 +257,19 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
         train_llm: a.train_llm,
         progress: a.progress,
         trace_every: 10,
+        oracle: a
+            .oracle
+            .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
     };
+    if (a.oracle || a.decisions.is_some()) && !a.method.llm() {
+        bail!("--oracle and --decisions follow triggers, which only the -llm methods send");
+    }
     let run = sim::run(&o)?;
     if let Some(p) = &a.report_json {
         write_json(p, &run.report)?;
+    }
+    if let Some(p) = &a.decisions {
+        write_jsonl(p, &run.decisions)?;
     }
     if let Some(p) = &a.plot {
         let title = format!("{} · {} · {} episodes", a.method.name(), a.map.display(), a.episodes);

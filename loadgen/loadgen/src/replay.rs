@@ -7,11 +7,13 @@
 //!   by subscribing to `telemetry`, `trigger`, `outcome` and `mcu`;
 //!   `decode_errors`: serial-ingress's bad-frame counters over the replay.
 //! * Each Trigger written is matched with the Advice frame read back for it
-//!   (round 0): `trigger_to_advice`. Each frame written is matched with its
+//!   (round 0): `trigger_to_advice`; with anytime advice, the provisional
+//!   rules answer is followed by a final one: `trigger_to_final`. Each frame written is matched with its
 //!   sample on the bus: `ingress_hop`. `controller_step` times the firmware's
 //!   `Controller::step` on this host, fed with the captured telemetry distances.
-//! * A broken budget, a frame that never reached the bus, or a trigger without
-//!   advice makes the run fail (exit status 1).
+//! * A broken budget, a frame that never reached the bus, a trigger without
+//!   advice, or a provisional answer without its final one makes the run fail
+//!   (exit status 1).
 
 use crate::latency::{Budget, BudgetResult, Latencies, LatencySummary, check};
 use crate::link::{decode, frames};
@@ -65,8 +67,13 @@ pub struct ReplayReport {
     pub advice_llm: u64,
     /// Of which from the fallback.
     pub advice_fallback: u64,
+    /// Of which provisional rules answers (anytime advice; each is followed by
+    /// a final one, counted as llm or fallback).
+    pub advice_rules: u64,
     /// Triggers never answered.
     pub unanswered_triggers: u64,
+    /// Triggers answered provisionally whose final answer never came.
+    pub finals_missing: u64,
     /// Latency paths, µs.
     pub latency_us: BTreeMap<String, LatencySummary>,
     /// Budgets checked.
@@ -85,6 +92,7 @@ fn key_of(m: &Message) -> Option<Key> {
         Message::Telemetry(t) => Some(("telemetry", u64::from(t.seq))),
         Message::Trigger(t) => Some(("trigger", u64::from(t.id))),
         Message::Outcome(o) => Some(("outcome", u64::from(o.advice_id))),
+        Message::Horizon(h) => Some(("horizon", u64::from(h.trigger_id))),
         Message::Hello(h) => Some(("mcu", h.uptime_ms)),
         Message::Heartbeat(h) => Some(("mcu", h.uptime_ms)),
         Message::Advice(_) => None,
@@ -101,10 +109,11 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
             let t: Subscriber<topic::Telemetry> = bus.subscriber()?;
             let g: Subscriber<topic::Trigger> = bus.subscriber()?;
             let o: Subscriber<topic::Outcome> = bus.subscriber()?;
+            let h: Subscriber<topic::Horizon> = bus.subscriber()?;
             let m: Subscriber<topic::Mcu> = bus.subscriber()?;
-            Ok((bus, t, g, o, m))
+            Ok((bus, t, g, o, h, m))
         };
-        let (bus, t, g, o, m) = match setup() {
+        let (bus, t, g, o, h, m) = match setup() {
             Ok(x) => {
                 let _ = ready_tx.send(Ok(()));
                 x
@@ -118,7 +127,7 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
             Ok(w) => w,
             Err(_) => return,
         };
-        let _guards: Vec<_> = [t.listener(), g.listener(), o.listener(), m.listener()]
+        let _guards: Vec<_> = [t.listener(), g.listener(), o.listener(), h.listener(), m.listener()]
             .into_iter()
             .filter_map(|l| ws.attach_notification(l).ok())
             .collect();
@@ -137,6 +146,9 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
             let _ = o.drain(|_, x| {
                 let _ = tx.send((("outcome", u64::from(x.advice_id)), now));
             });
+            let _ = h.drain(|_, x| {
+                let _ = tx.send((("horizon", u64::from(x.trigger_id)), now));
+            });
             let _ = m.drain(|_, x| {
                 let _ = tx.send((("mcu", x.uptime_ms), now));
             });
@@ -152,6 +164,164 @@ fn decode_errors(m: &Monitor) -> u64 {
         .iter()
         .map(|k| c.get(*k).copied().unwrap_or(0))
         .sum()
+}
+
+/// The advice read back, matched to the triggers written.
+#[derive(Default)]
+struct Answers {
+    decoder: Decoder,
+    /// Triggers written and not answered yet: when.
+    open: HashMap<u32, Instant>,
+    /// Triggers answered provisionally (anytime) whose final answer is awaited.
+    finals: HashMap<u32, Instant>,
+    received: u64,
+    llm: u64,
+    fallback: u64,
+    rules: u64,
+}
+
+impl Answers {
+    fn written(&mut self, trigger_id: u32, at: Instant) {
+        self.open.insert(trigger_id, at);
+    }
+
+    fn take(&mut self, link: &Link, lat: &mut Latencies) {
+        while let Some((at, frame)) = link.try_recv() {
+            let advice: Vec<_> = self
+                .decoder
+                .feed(&frame)
+                .filter_map(|r| match r {
+                    Ok(Message::Advice(a)) => Some(a),
+                    _ => None,
+                })
+                .collect();
+            for a in advice {
+                self.received += 1;
+                match a.source {
+                    AdviceSource::Fallback => self.fallback += 1,
+                    AdviceSource::Rules => self.rules += 1,
+                    AdviceSource::Llm | AdviceSource::Correction => self.llm += 1,
+                }
+                if a.round != 0 {
+                    continue;
+                }
+                if let Some(w) = self.open.remove(&a.trigger_id) {
+                    lat.record("trigger_to_advice", at.saturating_duration_since(w));
+                    if a.source == AdviceSource::Rules {
+                        self.finals.insert(a.trigger_id, w);
+                    }
+                } else if a.source != AdviceSource::Rules
+                    && let Some(w) = self.finals.remove(&a.trigger_id)
+                {
+                    lat.record("trigger_to_final", at.saturating_duration_since(w));
+                }
+            }
+        }
+    }
+
+    fn waiting(&self) -> bool {
+        !self.open.is_empty() || !self.finals.is_empty()
+    }
+}
+
+/// The frames written, and their samples seen on the bus.
+#[derive(Default)]
+struct Ingestion {
+    /// Last write time per key (for the hop) and how often each key was
+    /// written (a key may repeat, e.g. two heartbeats of one uptime).
+    written: HashMap<Key, (Instant, u64)>,
+    seen: HashMap<Key, u64>,
+    sent: u64,
+}
+
+impl Ingestion {
+    fn written(&mut self, k: Key, at: Instant) {
+        self.sent += 1;
+        let e = self.written.entry(k).or_insert((at, 0));
+        *e = (at, e.1 + 1);
+    }
+
+    fn take(&mut self, bus: &Receiver<(Key, Instant)>, lat: &mut Latencies) {
+        while let Ok((k, at)) = bus.try_recv() {
+            if let Some((w, _)) = self.written.get(&k) {
+                lat.record("ingress_hop", at.saturating_duration_since(*w));
+            }
+            *self.seen.entry(k).or_default() += 1;
+        }
+    }
+
+    fn ingested(&self) -> u64 {
+        self.written.iter().map(|(k, (_, n))| (*n).min(self.seen.get(k).copied().unwrap_or(0))).sum()
+    }
+}
+
+/// What the capture carried besides its frames.
+struct Sent {
+    triggers: u64,
+    policy: Policy,
+    distances: Vec<[u16; 3]>,
+    seconds: f64,
+}
+
+/// Writes the capture's records with their timing (scaled by `speed`),
+/// taking in answers and bus samples meanwhile.
+fn send_records(
+    records: &[hybridnav_capture::Record],
+    speed: Option<f64>,
+    link: &mut Link,
+    bus: &Receiver<(Key, Instant)>,
+    ing: &mut Ingestion,
+    answers: &mut Answers,
+    lat: &mut Latencies,
+) -> anyhow::Result<Sent> {
+    let started = Instant::now();
+    let t0 = records.first().map_or(0, |r| r.t_ns);
+    let mut sent = Sent { triggers: 0, policy: Policy::QLearning, distances: Vec::new(), seconds: 0.0 };
+    for r in records {
+        if let Some(speed) = speed {
+            let target = started + Duration::from_nanos(((r.t_ns.saturating_sub(t0)) as f64 / speed) as u64);
+            while let Some(left) = target.checked_duration_since(Instant::now()) {
+                ing.take(bus, lat);
+                answers.take(link, lat);
+                std::thread::sleep(left.min(Duration::from_millis(2)));
+            }
+        }
+        let now = Instant::now();
+        link.write(&r.bytes)?;
+        for f in frames(&r.bytes) {
+            let Some(m) = decode(f) else { continue };
+            let Some(k) = key_of(&m) else { continue };
+            ing.written(k, now);
+            match &m {
+                Message::Trigger(t) => {
+                    sent.triggers += 1;
+                    answers.written(t.id, now);
+                }
+                Message::Hello(h) => sent.policy = h.policy,
+                Message::Telemetry(t) => sent.distances.push(t.distances_mm),
+                _ => {}
+            }
+        }
+        ing.take(bus, lat);
+        answers.take(link, lat);
+    }
+    sent.seconds = started.elapsed().as_secs_f64();
+    Ok(sent)
+}
+
+/// Times the firmware core on this host, fed the captured distances.
+fn time_controller(policy: Policy, distances: &[[u16; 3]], lat: &mut Latencies) -> anyhow::Result<()> {
+    let mlp = Mlp::from_blob(DEFAULT_BLOB).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let kind = if policy == Policy::Dqn { PolicyKind::Dqn(mlp) } else { PolicyKind::QLearning };
+    let mut ctl = Controller::new(ControllerConfig::default(), kind, 1);
+    for (k, d) in distances.iter().enumerate() {
+        let r =
+            Readings { tof: [Ok(d[0]), Ok(d[1]), Ok(d[2])], goal: Some(GoalFix { bearing_rad: 0.0, distance_m: 5.0 }) };
+        let t = Instant::now();
+        let _ = ctl.step(&r, k as u64 * 10_000);
+        lat.record("controller_step", t.elapsed());
+    }
+    Ok(())
 }
 
 /// Replays; returns the report (check `ok`).
@@ -176,125 +346,45 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let errors_before = decode_errors(&monitor);
 
     let mut lat = Latencies::new();
-    // Last write time per key (for the hop) and how often each key was written
-    // and seen (a key may repeat, e.g. two heartbeats of one uptime).
-    let mut written: HashMap<Key, (Instant, u64)> = HashMap::new();
-    let mut seen: HashMap<Key, u64> = HashMap::new();
-    let mut triggers: HashMap<u32, Instant> = HashMap::new();
-    let mut rx_decoder: Decoder = Decoder::new();
-    let (mut frames_sent, mut triggers_sent) = (0u64, 0u64);
-    let mut policy = Policy::QLearning;
-    let mut telemetry_distances = Vec::new();
-
-    let mut take_in = |written: &HashMap<Key, (Instant, u64)>,
-                       seen: &mut HashMap<Key, u64>,
-                       triggers: &mut HashMap<u32, Instant>,
-                       lat: &mut Latencies,
-                       link: &Link,
-                       counts: &mut (u64, u64, u64)| {
-        while let Ok((k, at)) = bus_rx.try_recv() {
-            if let Some((w, _)) = written.get(&k) {
-                lat.record("ingress_hop", at.saturating_duration_since(*w));
-            }
-            *seen.entry(k).or_default() += 1;
-        }
-        while let Some((at, frame)) = link.try_recv() {
-            for r in rx_decoder.feed(&frame) {
-                if let Ok(Message::Advice(a)) = r {
-                    counts.0 += 1;
-                    if a.source == AdviceSource::Fallback {
-                        counts.2 += 1;
-                    } else {
-                        counts.1 += 1;
-                    }
-                    if a.round == 0
-                        && let Some(w) = triggers.remove(&a.trigger_id)
-                    {
-                        lat.record("trigger_to_advice", at.saturating_duration_since(w));
-                    }
-                }
-            }
-        }
-    };
-
-    let started = Instant::now();
-    let t0 = records.first().map_or(0, |r| r.t_ns);
-    let mut counts = (0u64, 0u64, 0u64);
-    for r in &records {
-        if let Some(speed) = o.speed {
-            let target = started + Duration::from_nanos(((r.t_ns.saturating_sub(t0)) as f64 / speed) as u64);
-            while let Some(left) = target.checked_duration_since(Instant::now()) {
-                take_in(&written, &mut seen, &mut triggers, &mut lat, &link, &mut counts);
-                std::thread::sleep(left.min(Duration::from_millis(2)));
-            }
-        }
-        let now = Instant::now();
-        link.write(&r.bytes)?;
-        for f in frames(&r.bytes) {
-            let Some(m) = decode(f) else { continue };
-            let Some(k) = key_of(&m) else { continue };
-            frames_sent += 1;
-            let e = written.entry(k).or_insert((now, 0));
-            *e = (now, e.1 + 1);
-            match &m {
-                Message::Trigger(t) => {
-                    triggers_sent += 1;
-                    triggers.insert(t.id, now);
-                }
-                Message::Hello(h) => policy = h.policy,
-                Message::Telemetry(t) => telemetry_distances.push(t.distances_mm),
-                _ => {}
-            }
-        }
-        take_in(&written, &mut seen, &mut triggers, &mut lat, &link, &mut counts);
-    }
-    let sent_s = started.elapsed().as_secs_f64();
+    let mut ing = Ingestion::default();
+    let mut answers = Answers::default();
+    let sent = send_records(&records, o.speed, &mut link, &bus_rx, &mut ing, &mut answers, &mut lat)?;
     // Wait for the last answers and samples: a deadline and a margin.
     let end = Instant::now() + Duration::from_millis(cfg.prompt.deadline_ms + 1500);
-    let ingested = |seen: &HashMap<Key, u64>, written: &HashMap<Key, (Instant, u64)>| -> u64 {
-        written.iter().map(|(k, (_, n))| (*n).min(seen.get(k).copied().unwrap_or(0))).sum()
-    };
-    while Instant::now() < end && (!triggers.is_empty() || ingested(&seen, &written) < frames_sent) {
-        take_in(&written, &mut seen, &mut triggers, &mut lat, &link, &mut counts);
+    while Instant::now() < end && (answers.waiting() || ing.ingested() < ing.sent) {
+        ing.take(&bus_rx, &mut lat);
+        answers.take(&link, &mut lat);
         std::thread::sleep(Duration::from_millis(5));
     }
-    let (advice, advice_llm, advice_fallback) = counts;
     stop.store(true, Ordering::Relaxed);
     monitor.poll(Duration::from_millis(2 * cfg.bus.heartbeat_ms))?;
     let errors = decode_errors(&monitor).saturating_sub(errors_before);
+    time_controller(sent.policy, &sent.distances, &mut lat)?;
 
-    // controller_step: the firmware core on this host, fed the captured distances.
-    let mlp = Mlp::from_blob(DEFAULT_BLOB).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let kind = if policy == Policy::Dqn { PolicyKind::Dqn(mlp) } else { PolicyKind::QLearning };
-    let mut ctl = Controller::new(ControllerConfig::default(), kind, 1);
-    for (k, d) in telemetry_distances.iter().enumerate() {
-        let r =
-            Readings { tof: [Ok(d[0]), Ok(d[1]), Ok(d[2])], goal: Some(GoalFix { bearing_rad: 0.0, distance_m: 5.0 }) };
-        let t = Instant::now();
-        let _ = ctl.step(&r, k as u64 * 10_000);
-        lat.record("controller_step", t.elapsed());
-    }
-
-    let frames_ingested = ingested(&seen, &written);
+    let frames_ingested = ing.ingested();
     let budgets = check(&o.budgets, &lat);
-    let unanswered = triggers.len() as u64;
-    let ok = budgets.iter().all(|b| b.ok) && frames_ingested == frames_sent && unanswered == 0;
+    let unanswered = answers.open.len() as u64;
+    let finals_missing = answers.finals.len() as u64;
+    let ok = budgets.iter().all(|b| b.ok) && frames_ingested == ing.sent && unanswered == 0 && finals_missing == 0;
     let mut replay = BTreeMap::new();
     replay.insert("capture", o.file.display().to_string().into());
     replay.insert("metadata", serde_json::to_value(&cap.metadata)?);
     replay.insert("records", records.len().into());
     replay.insert("speed", o.speed.map_or("max".into(), |s| s.into()));
-    replay.insert("send_time_s", sent_s.into());
-    replay.insert("frame_rate_hz", (if sent_s > 0.0 { frames_sent as f64 / sent_s } else { 0.0 }).into());
+    replay.insert("send_time_s", sent.seconds.into());
+    let rate = if sent.seconds > 0.0 { ing.sent as f64 / sent.seconds } else { 0.0 };
+    replay.insert("frame_rate_hz", rate.into());
     Ok(ReplayReport {
-        frames_sent,
+        frames_sent: ing.sent,
         frames_ingested,
         decode_errors: errors,
-        triggers_sent,
-        advice_received: advice,
-        advice_llm,
-        advice_fallback,
+        triggers_sent: sent.triggers,
+        advice_received: answers.received,
+        advice_llm: answers.llm,
+        advice_fallback: answers.fallback,
+        advice_rules: answers.rules,
         unanswered_triggers: unanswered,
+        finals_missing,
         latency_us: lat.summary(),
         budgets,
         ok,

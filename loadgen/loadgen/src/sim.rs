@@ -10,8 +10,10 @@
 //! local policy alone (unless `--train-llm`); the Q-table carries over between
 //! all episodes, and ε decays per episode. Only measured episodes are reported.
 
+use crate::decisions::{DecisionRecord, SituationSummary};
 use crate::latency::{Latencies, LatencySummary};
-use crate::link::{McuLink, Recorder};
+use crate::link::{LinkStats, McuLink, Recorder};
+use crate::oracle::{self, OracleOptions};
 use anyhow::{Context, bail};
 use hybridnav_capture::Direction;
 use hybridnav_config::Config;
@@ -22,7 +24,9 @@ use hybridnav_harness::{Link, Pty, ServiceOptions, ServiceSet};
 use hybridnav_protocol::Situation;
 use hybridnav_sim::metrics::Estimate;
 use hybridnav_sim::world::episode_seed;
-use hybridnav_sim::{EpisodeMetrics, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig};
+use hybridnav_sim::{
+    EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
+};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -118,6 +122,8 @@ pub struct SimOptions {
     pub progress: bool,
     /// Trajectory points kept per episode for plots (every n-th step).
     pub trace_every: usize,
+    /// Label every trigger with the oracle's counterfactual rollouts.
+    pub oracle: Option<OracleOptions>,
 }
 
 impl SimOptions {
@@ -145,6 +151,7 @@ impl SimOptions {
             train_llm: false,
             progress: false,
             trace_every: 10,
+            oracle: None,
         }
     }
 }
@@ -218,9 +225,18 @@ pub struct SimReport {
     pub deadlock_recovery_rate: Option<f64>,
     /// Mean BARN score.
     pub barn_score: Option<f64>,
-    /// Advice received from the services (each answered call to the Pi).
+    /// Advice frames received from the services, every source.
+    pub advice_received: u64,
+    /// Of which the model's (first answers and corrections).
+    pub advice_llm: u64,
+    /// Of which the fallback's (the model missed, failed, was below its margin, or is off).
+    pub advice_fallback: u64,
+    /// Of which provisional rules answers (anytime advice).
+    pub advice_rules: u64,
+    /// Deprecated alias of `advice_received` (it always counted fallbacks too);
+    /// kept for one release, see docs/loadgen.md.
     pub llm_calls: u64,
-    /// Of which answered by the fallback.
+    /// Deprecated alias of `advice_fallback`.
     pub fallbacks: u64,
     /// Triggers sent.
     pub triggers: u64,
@@ -232,6 +248,10 @@ pub struct SimReport {
     pub unanswered: u64,
     /// Latency paths, µs.
     pub latency_us: BTreeMap<String, LatencySummary>,
+    /// Per situation (measured episodes): triggers, horizon labels by the
+    /// advisor whose answer was driven, the model's overrides of the rules,
+    /// and — with `--oracle` — agreement and regret against the oracle.
+    pub advice_by_situation: BTreeMap<&'static str, SituationSummary>,
     /// 95 % intervals of the rates and means.
     pub confidence: BTreeMap<&'static str, Option<(f64, f64)>>,
     /// What ran: map, start, goal, policy, blob, table.
@@ -320,6 +340,293 @@ pub struct SimRun {
     pub grid: Arc<OccupancyGrid>,
     /// The latency histograms.
     pub latencies: Latencies,
+    /// What became of every trigger (training episodes included).
+    pub decisions: Vec<DecisionRecord>,
+}
+
+/// The policy of a run, recorded in `setup`.
+fn policy_of(
+    o: &SimOptions,
+    setup: &mut BTreeMap<&'static str, serde_json::Value>,
+) -> anyhow::Result<PolicyKind<'static>> {
+    if !o.method.dqn() {
+        return Ok(PolicyKind::QLearning);
+    }
+    let blob = load_blob(o.dqn_blob.as_deref())?;
+    let mlp = Mlp::from_blob(blob).map_err(|e| anyhow::anyhow!("DQN blob: {e}"))?;
+    setup.insert(
+        "dqn_blob",
+        serde_json::json!({
+            "name": mlp.name(),
+            "crc32": format!("{:08x}", mlp.crc()),
+            "params": mlp.params(),
+            "widths": mlp.widths(),
+            "trained": mlp.trained(),
+        }),
+    );
+    Ok(PolicyKind::Dqn(mlp))
+}
+
+/// The virtual MCU, with the Q-table loaded when one is given.
+fn controller_of(
+    o: &SimOptions,
+    policy: PolicyKind<'static>,
+    setup: &mut BTreeMap<&'static str, serde_json::Value>,
+) -> anyhow::Result<Controller<'static>> {
+    let mut ccfg = ControllerConfig::default();
+    ccfg.decision.enabled = o.method.llm();
+    let mut ctl = Controller::new(ccfg, policy, o.seed);
+    if let (false, Some(p)) = (o.method.dqn(), &o.q_table) {
+        let path = p.display().to_string();
+        match load_table(p)? {
+            Some((t, eps)) => {
+                setup.insert(
+                    "q_table",
+                    serde_json::json!({"path": path, "episodes_trained": t.episodes, "epsilon": eps}),
+                );
+                ctl.load_table(t, eps);
+            }
+            None => {
+                setup.insert("q_table", serde_json::json!({"path": path, "episodes_trained": 0}));
+            }
+        }
+    }
+    Ok(ctl)
+}
+
+fn progress_bar(o: &SimOptions, total: usize) -> Option<indicatif::ProgressBar> {
+    o.progress.then(|| {
+        let b = indicatif::ProgressBar::new(total as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} episodes ({elapsed})")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    })
+}
+
+/// The first Trigger among a step's frames.
+fn trigger_in(frames: &[u8]) -> Option<hybridnav_protocol::Trigger> {
+    let mut d: hybridnav_protocol::Decoder = hybridnav_protocol::Decoder::new();
+    d.feed(frames).find_map(|r| match r {
+        Ok(hybridnav_protocol::Message::Trigger(t)) => Some(t),
+        _ => None,
+    })
+}
+
+/// What a run gathers over its episodes.
+#[derive(Default)]
+struct Gathered {
+    lat: Latencies,
+    metrics: Vec<EpisodeMetrics>,
+    records: Vec<EpisodeRecord>,
+    traces: Traces,
+    mcu_us: u64,
+    sim_s: f64,
+}
+
+/// A played episode: how it ended, the trajectory kept for plots, its metrics.
+struct Played {
+    outcome: Outcome,
+    path: Vec<(f64, f64)>,
+    tracker: EpisodeTracker,
+}
+
+/// Everything a running simulation holds.
+struct Rig<'o> {
+    o: &'o SimOptions,
+    world: World,
+    ctl: Controller<'static>,
+    services: Option<Services>,
+    recorder: Option<Recorder>,
+    g: Gathered,
+}
+
+impl Rig<'_> {
+    /// Before a step at `next_us`: waits as latency charging demands, takes in
+    /// advice, hands what is due to the controller.
+    fn take_advice(&mut self, next_us: u64) -> anyhow::Result<()> {
+        let Some(s) = self.services.as_mut() else { return Ok(()) };
+        s.link.wait_to_advance(next_us, &mut self.g.lat);
+        s.link.poll(next_us, &mut self.g.lat);
+        for (due, f) in s.link.take_due(next_us) {
+            self.ctl.receive(&f);
+            if let Some(r) = self.recorder.as_mut() {
+                r.record(Direction::PiToMcu, due.min(next_us), &f)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends the controller's frames (through the services, if any) and records them.
+    fn send(&mut self, frames: Vec<u8>) -> anyhow::Result<()> {
+        let written = match self.services.as_mut() {
+            Some(s) => s.link.send(&frames, self.g.mcu_us)?,
+            None => frames,
+        };
+        if let Some(r) = self.recorder.as_mut() {
+            r.record(Direction::McuToPi, self.g.mcu_us, &written)?;
+        }
+        Ok(())
+    }
+
+    /// One episode; returns its outcome and the trajectory kept for plots.
+    fn episode(&mut self, training: bool) -> anyhow::Result<Played> {
+        let mut tracker = self.world.tracker();
+        let mut path = Vec::new();
+        let mut step = 0usize;
+        let realtime_start = (Instant::now(), self.g.mcu_us);
+        loop {
+            let next_us = self.g.mcu_us + 10_000;
+            self.take_advice(next_us)?;
+            if self.o.realtime {
+                let target = realtime_start.0 + Duration::from_micros(next_us - realtime_start.1);
+                if let Some(d) = target.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+            }
+            self.g.mcu_us = next_us;
+            let readings = self.world.sense();
+            let t0 = Instant::now();
+            let out = self.ctl.step(&readings, next_us);
+            self.g.lat.record("controller_step", t0.elapsed());
+            let (motor, trigger, frames) = (out.motor, out.events.trigger, out.frames.to_vec());
+            // The oracle forks here: the controller after this step, the world
+            // before it moves.
+            let label = match (&self.o.oracle, trigger) {
+                (Some(opts), Some(_)) => trigger_in(&frames).and_then(|t| {
+                    oracle::label_trigger(&self.ctl, &self.world, motor, next_us, &t, opts).map(|l| (t.id, l))
+                }),
+                _ => None,
+            };
+            self.send(frames)?;
+            if let (Some((id, l)), Some(s)) = (label, self.services.as_mut()) {
+                s.link.decisions.oracle(id, l);
+            }
+            let res = self.world.step(motor, 0.01);
+            let pose = self.world.pose();
+            tracker.record(res.time_s, pose);
+            if let Some((_, s)) = trigger
+                && !training
+            {
+                self.g.traces.triggers.push((pose.x, pose.y, s));
+            }
+            if !training && step.is_multiple_of(self.o.trace_every.max(1)) {
+                path.push((pose.x, pose.y));
+            }
+            step += 1;
+            if let (Some(end), Some(outcome)) = (res.end(), res.outcome()) {
+                let frames = self.ctl.end_episode(end, next_us).to_vec();
+                self.send(frames)?;
+                self.g.sim_s += res.time_s;
+                path.push((pose.x, pose.y));
+                return Ok(Played { outcome, path, tracker });
+            }
+        }
+    }
+
+    /// Keeps a measured episode's figures.
+    fn keep(&mut self, ep: usize, played: Played, before: LinkStats) {
+        let Played { outcome, path, tracker } = played;
+        let m = tracker.finish(outcome);
+        let after = self.link_stats();
+        self.g.records.push(EpisodeRecord {
+            episode: ep,
+            outcome: outcome_name(outcome),
+            duration_s: m.duration_s,
+            time_to_goal_s: m.time_to_goal_s,
+            deadlocks: m.n_deadlocks(),
+            deadlocks_recovered: m.n_recovered(),
+            barn_score: m.barn_score,
+            distance_m: m.distance_m,
+            triggers: after.triggers - before.triggers,
+            advice: after.advice - before.advice,
+            fallbacks: after.fallback - before.fallback,
+            epsilon: self.ctl.epsilon(),
+        });
+        self.g.traces.paths.push((outcome_name(outcome), path));
+        if self.o.scenario == ScenarioArg::Dynamic && self.g.traces.movers.is_empty() {
+            self.g.traces.movers = self
+                .world
+                .movers()
+                .iter()
+                .map(|m| {
+                    let (a, b) = m.track();
+                    vec![(a.x, a.y), (b.x, b.y)]
+                })
+                .collect();
+        }
+        self.g.metrics.push(m);
+    }
+
+    fn link_stats(&self) -> LinkStats {
+        self.services.as_ref().map(|s| s.link.stats).unwrap_or_default()
+    }
+
+    /// Lets answers still on their way arrive, so they are counted.
+    fn drain(&mut self) {
+        let Some(s) = self.services.as_mut() else { return };
+        let end = Instant::now() + Duration::from_millis(self.o.service_config.prompt.deadline_ms + 700);
+        while s.link.waiting() && Instant::now() < end {
+            s.link.wait_to_advance(u64::MAX, &mut self.g.lat);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+fn report_of(
+    o: &SimOptions,
+    rig: &Rig<'_>,
+    setup: BTreeMap<&'static str, serde_json::Value>,
+    wall_s: f64,
+) -> SimReport {
+    let g = &rig.g;
+    let stats = rig.link_stats();
+    let sum = Summary::from_episodes(&g.metrics);
+    let mut confidence = BTreeMap::new();
+    confidence.insert("success_rate", ci(&sum.success));
+    confidence.insert("collision_rate", ci(&sum.collision));
+    confidence.insert("timeout_rate", ci(&sum.timeout));
+    confidence.insert("mean_time_to_goal_s", ci(&sum.time_to_goal_s));
+    confidence.insert("deadlock_recovery_rate", ci(&sum.recovery));
+    confidence.insert("barn_score", ci(&sum.barn_score));
+    let mut timing = BTreeMap::new();
+    timing.insert("sim_time_s", g.sim_s);
+    timing.insert("wall_time_s", wall_s);
+    timing.insert("speedup", if wall_s > 0.0 { g.sim_s / wall_s } else { 0.0 });
+    let advice_by_situation =
+        rig.services.as_ref().map(|s| s.link.decisions.summary(o.train_episodes)).unwrap_or_default();
+    SimReport {
+        method: o.method,
+        scenario: o.scenario,
+        seed: o.seed,
+        episodes: o.episodes,
+        train_episodes: o.train_episodes,
+        success_rate: value(&sum.success),
+        collision_rate: value(&sum.collision),
+        timeout_rate: value(&sum.timeout),
+        mean_time_to_goal_s: value(&sum.time_to_goal_s),
+        deadlocks: sum.deadlocks,
+        deadlocks_recovered: sum.recovered,
+        deadlock_recovery_rate: value(&sum.recovery),
+        barn_score: value(&sum.barn_score),
+        advice_received: stats.advice,
+        advice_llm: stats.llm,
+        advice_fallback: stats.fallback,
+        advice_rules: stats.rules,
+        llm_calls: stats.advice,
+        fallbacks: stats.fallback,
+        triggers: stats.triggers,
+        corrections: stats.corrections,
+        late_advice: stats.late,
+        unanswered: stats.unanswered,
+        latency_us: g.lat.summary(),
+        advice_by_situation,
+        confidence,
+        setup,
+        timing,
+        per_episode: g.records.clone(),
+    }
 }
 
 /// Runs the simulation.
@@ -334,219 +641,50 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
         ScenarioArg::Dynamic => Scenario::Dynamic,
     };
     let wcfg = WorldConfig { timeout_s: o.timeout_s, ..WorldConfig::default() };
-    let mut world = World::with_config(grid.clone(), o.start, o.goal, scenario, o.seed, wcfg)
+    let world = World::with_config(grid.clone(), o.start, o.goal, scenario, o.seed, wcfg)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let blob = load_blob(o.dqn_blob.as_deref())?;
     let mut setup: BTreeMap<&'static str, serde_json::Value> = BTreeMap::new();
     setup.insert("map", o.map.display().to_string().into());
     setup.insert("start", serde_json::json!([o.start.x, o.start.y, o.start.theta]));
     setup.insert("goal", serde_json::json!([o.goal.x, o.goal.y]));
-    let policy = if o.method.dqn() {
-        let mlp = Mlp::from_blob(blob).map_err(|e| anyhow::anyhow!("DQN blob: {e}"))?;
-        setup.insert("dqn_blob", serde_json::json!({"name": mlp.name(), "crc32": format!("{:08x}", mlp.crc()), "params": mlp.params(), "trained": false}));
-        PolicyKind::Dqn(mlp)
-    } else {
-        PolicyKind::QLearning
-    };
-    let mut ccfg = ControllerConfig::default();
-    ccfg.decision.enabled = o.method.llm();
-    let mut ctl = Controller::new(ccfg, policy, o.seed);
-    if let (false, Some(p)) = (o.method.dqn(), &o.q_table) {
-        match load_table(p)? {
-            Some((t, eps)) => {
-                setup.insert("q_table", serde_json::json!({"path": p.display().to_string(), "episodes_trained": t.episodes, "epsilon": eps}));
-                ctl.load_table(t, eps);
-            }
-            None => {
-                setup.insert("q_table", serde_json::json!({"path": p.display().to_string(), "episodes_trained": 0}));
-            }
-        }
-    }
-    let mut services = if o.method.llm() { Some(start_services(o)?) } else { None };
-    let mut recorder = match &o.record {
-        Some(p) => Some(Recorder::create(
-            p,
-            &[("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())],
-        )?),
-        None => None,
-    };
-    let mut lat = Latencies::new();
+    let policy = policy_of(o, &mut setup)?;
+    let ctl = controller_of(o, policy, &mut setup)?;
+    let services = if o.method.llm() { Some(start_services(o)?) } else { None };
+    let meta = [("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())];
+    let recorder = o.record.as_ref().map(|p| Recorder::create(p, &meta)).transpose()?;
+    let mut rig = Rig { o, world, ctl, services, recorder, g: Gathered::default() };
     let total = o.train_episodes + o.episodes;
-    let bar = if o.progress {
-        let b = indicatif::ProgressBar::new(total as u64);
-        b.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} episodes ({elapsed})")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        Some(b)
-    } else {
-        None
-    };
-    let mut metrics: Vec<EpisodeMetrics> = Vec::new();
-    let mut records = Vec::new();
-    let mut traces = Traces::default();
-    let mut mcu_us: u64 = 0;
-    let mut sim_s = 0.0;
+    let bar = progress_bar(o, total);
     for ep in 0..total {
         let training = ep < o.train_episodes;
-        ctl.set_assistance(o.method.llm() && (!training || o.train_llm));
-        world.reset(episode_seed(o.seed, ep as u64));
-        let mut tracker = world.tracker();
-        let mut path = Vec::new();
-        let before = services.as_ref().map(|s| s.link.stats).unwrap_or_default();
-        let mut step = 0usize;
-        let realtime_start = (Instant::now(), mcu_us);
-        let outcome = loop {
-            let next_us = mcu_us + 10_000;
-            if let Some(s) = services.as_mut() {
-                s.link.wait_to_advance(next_us, &mut lat);
-                s.link.poll(next_us, &mut lat);
-                for (due, f) in s.link.take_due(next_us) {
-                    ctl.receive(&f);
-                    if let Some(r) = recorder.as_mut() {
-                        r.record(Direction::PiToMcu, due.min(next_us), &f)?;
-                    }
-                }
-            }
-            if o.realtime {
-                let target = realtime_start.0 + Duration::from_micros(next_us - realtime_start.1);
-                if let Some(d) = target.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(d);
-                }
-            }
-            mcu_us = next_us;
-            let readings = world.sense();
-            let t0 = Instant::now();
-            let out = ctl.step(&readings, mcu_us);
-            lat.record("controller_step", t0.elapsed());
-            let motor = out.motor;
-            let trigger = out.events.trigger;
-            let frames = out.frames.to_vec();
-            let written = match services.as_mut() {
-                Some(s) => s.link.send(&frames, mcu_us)?,
-                None => frames,
-            };
-            if let Some(r) = recorder.as_mut() {
-                r.record(Direction::McuToPi, mcu_us, &written)?;
-            }
-            let res = world.step(motor, 0.01);
-            let pose = world.pose();
-            tracker.record(res.time_s, pose);
-            if let Some((_, s)) = trigger
-                && !training
-            {
-                traces.triggers.push((pose.x, pose.y, s));
-            }
-            if !training && step.is_multiple_of(o.trace_every.max(1)) {
-                path.push((pose.x, pose.y));
-            }
-            step += 1;
-            if let (Some(end), Some(outcome)) = (res.end(), res.outcome()) {
-                let frames = ctl.end_episode(end, mcu_us).to_vec();
-                let written = match services.as_mut() {
-                    Some(s) => s.link.send(&frames, mcu_us)?,
-                    None => frames,
-                };
-                if let Some(r) = recorder.as_mut() {
-                    r.record(Direction::McuToPi, mcu_us, &written)?;
-                }
-                sim_s += res.time_s;
-                path.push((pose.x, pose.y));
-                break outcome;
-            }
-        };
+        rig.ctl.set_assistance(o.method.llm() && (!training || o.train_llm));
+        rig.world.reset(episode_seed(o.seed, ep as u64));
+        if let Some(s) = rig.services.as_mut() {
+            s.link.decisions.set_episode(ep);
+        }
+        let before = rig.link_stats();
+        let played = rig.episode(training)?;
         if let Some(b) = &bar {
-            b.set_message(format!("{} {}", if training { "training" } else { o.method.name() }, outcome_name(outcome)));
+            let what = if training { "training" } else { o.method.name() };
+            b.set_message(format!("{what} {}", outcome_name(played.outcome)));
             b.inc(1);
         }
-        if training {
-            continue;
+        if !training {
+            rig.keep(ep, played, before);
         }
-        let m = tracker.finish(outcome);
-        let after = services.as_ref().map(|s| s.link.stats).unwrap_or_default();
-        records.push(EpisodeRecord {
-            episode: ep,
-            outcome: outcome_name(outcome),
-            duration_s: m.duration_s,
-            time_to_goal_s: m.time_to_goal_s,
-            deadlocks: m.n_deadlocks(),
-            deadlocks_recovered: m.n_recovered(),
-            barn_score: m.barn_score,
-            distance_m: m.distance_m,
-            triggers: after.triggers - before.triggers,
-            advice: after.advice - before.advice,
-            fallbacks: after.fallback - before.fallback,
-            epsilon: ctl.epsilon(),
-        });
-        traces.paths.push((outcome_name(outcome), path));
-        if o.scenario == ScenarioArg::Dynamic && traces.movers.is_empty() {
-            traces.movers = world
-                .movers()
-                .iter()
-                .map(|m| {
-                    let (a, b) = m.track();
-                    vec![(a.x, a.y), (b.x, b.y)]
-                })
-                .collect();
-        }
-        metrics.push(m);
     }
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    // Let answers still on their way arrive, so they are counted.
-    if let Some(s) = services.as_mut() {
-        let end = Instant::now() + Duration::from_millis(o.service_config.prompt.deadline_ms + 700);
-        while s.link.waiting() && Instant::now() < end {
-            s.link.wait_to_advance(u64::MAX, &mut lat);
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-    if let Some(r) = recorder.take() {
+    rig.drain();
+    if let Some(r) = rig.recorder.take() {
         r.finish()?;
     }
     if let (false, Some(p)) = (o.method.dqn(), &o.q_table) {
-        save_table(p, ctl.table(), ctl.epsilon())?;
+        save_table(p, rig.ctl.table(), rig.ctl.own_epsilon())?;
     }
-    let stats = services.as_ref().map(|s| s.link.stats).unwrap_or_default();
-    let sum = Summary::from_episodes(&metrics);
-    let mut confidence = BTreeMap::new();
-    confidence.insert("success_rate", ci(&sum.success));
-    confidence.insert("collision_rate", ci(&sum.collision));
-    confidence.insert("timeout_rate", ci(&sum.timeout));
-    confidence.insert("mean_time_to_goal_s", ci(&sum.time_to_goal_s));
-    confidence.insert("deadlock_recovery_rate", ci(&sum.recovery));
-    confidence.insert("barn_score", ci(&sum.barn_score));
-    let wall_s = wall.elapsed().as_secs_f64();
-    let mut timing = BTreeMap::new();
-    timing.insert("sim_time_s", sim_s);
-    timing.insert("wall_time_s", wall_s);
-    timing.insert("speedup", if wall_s > 0.0 { sim_s / wall_s } else { 0.0 });
-    let report = SimReport {
-        method: o.method,
-        scenario: o.scenario,
-        seed: o.seed,
-        episodes: o.episodes,
-        train_episodes: o.train_episodes,
-        success_rate: value(&sum.success),
-        collision_rate: value(&sum.collision),
-        timeout_rate: value(&sum.timeout),
-        mean_time_to_goal_s: value(&sum.time_to_goal_s),
-        deadlocks: sum.deadlocks,
-        deadlocks_recovered: sum.recovered,
-        deadlock_recovery_rate: value(&sum.recovery),
-        barn_score: value(&sum.barn_score),
-        llm_calls: stats.advice,
-        fallbacks: stats.fallback,
-        triggers: stats.triggers,
-        corrections: stats.corrections,
-        late_advice: stats.late,
-        unanswered: stats.unanswered,
-        latency_us: lat.summary(),
-        confidence,
-        setup,
-        timing,
-        per_episode: records,
-    };
-    Ok(SimRun { report, traces, grid, latencies: lat })
+    let report = report_of(o, &rig, setup, wall.elapsed().as_secs_f64());
+    let decisions = rig.services.as_ref().map(|s| s.link.decisions.records().to_vec()).unwrap_or_default();
+    let Rig { g, .. } = rig;
+    Ok(SimRun { report, traces: g.traces, grid, latencies: g.lat, decisions })
 }

@@ -1,13 +1,21 @@
 //! # feedback-evaluator — did the advice work?
 //!
 //! Owns the paper's feedback loop (§4). It follows every Advice on the bus to
-//! the Outcome the MCU measures for it: the advice was **effective** when the
-//! mean reward after it exceeds the mean reward before and the shield did not
-//! refuse it. Every advice and its outcome go into the RAG store (that is what
-//! later retrievals show the model). An ineffective advice triggers a
-//! correction request — the refinement prompt — to the prompt-builder, at most
-//! `feedback.max_correction_rounds` per trigger. An advice with no outcome
-//! after `feedback.outcome_timeout_ms` is stored without one and counted.
+//! what the MCU measures for it: the Outcome (mean reward before and after,
+//! stored for comparison) and the Horizon — what followed the trigger over the
+//! next seconds — whose **label** (`hybridnav_firmware::horizon::label`: no
+//! collision, clearance restored, the deadlock escaped, progress made, per
+//! situation) says whether the advice worked. Every advice, outcome and label
+//! goes into the RAG store (what later retrievals show the model, verified
+//! good answers first). A condemned advice of a situation whose advice still
+//! matters seconds later (Q-table, ε, α, speed) triggers a correction request
+//! — the refinement prompt — to the prompt-builder, at most
+//! `feedback.max_correction_rounds` per trigger; an answer the label did not
+//! condemn is never corrected. Of the provisional and final advice of an
+//! anytime trigger, the label goes to the one the MCU drove; the other is
+//! stored unlabelled (`superseded`). An advice with neither outcome nor
+//! horizon after `feedback.outcome_timeout_ms` is stored without them and
+//! counted.
 //!
 //! Every `feedback.report_every_s` it publishes (topic `dependence`) and logs
 //! how dependent the robot still is on the LLM: the share of telemetry samples
@@ -16,11 +24,12 @@
 use anyhow::Context;
 use clap::Parser;
 use hybridnav_bus::{
-    Bus, BusAdvice, BusCorrection, BusDependence, BusOutcome, BusTelemetry, BusTrigger, Publisher, Subscriber, now_ns,
-    topic,
+    Bus, BusAdvice, BusCorrection, BusDependence, BusHorizon, BusOutcome, BusTelemetry, BusTrigger, Publisher,
+    Subscriber, now_ns, topic,
 };
 use hybridnav_config::Config;
-use hybridnav_protocol::{AdviceSource, Outcome, TelemetryFlags};
+use hybridnav_firmware::horizon::{LabelRules, label};
+use hybridnav_protocol::{AdviceSource, Horizon, Outcome, TelemetryFlags};
 use hybridnav_rag::{RagError, Store, StoreOptions};
 use hybridnav_service::{Every, Health, Shutdown, init_logging, load_config, rss_kb, state};
 use iceoryx2::prelude::CallbackProgression;
@@ -45,6 +54,11 @@ struct Totals {
     fallback: u64,
     measured: u64,
     effective: u64,
+    labelled: u64,
+    good: u64,
+    superseded: u64,
+    unadvised_horizons: u64,
+    unknown_horizons: u64,
     corrections: u64,
     timed_out: u64,
     unknown_outcomes: u64,
@@ -58,6 +72,8 @@ struct Totals {
 struct Pending {
     advice: BusAdvice,
     since: Instant,
+    /// The advice row is in the store.
+    stored: bool,
 }
 
 /// Samples of the current reporting window.
@@ -76,6 +92,7 @@ struct Evaluator {
     dependence: Publisher<topic::Dependence>,
     triggers: HashMap<u32, (BusTrigger, Instant)>,
     pending: HashMap<u32, Pending>,
+    labels: LabelRules,
     totals: Totals,
     window: Window,
     window_start: Instant,
@@ -110,17 +127,24 @@ impl Evaluator {
         warn!(error = %e, "RAG store write failed");
     }
 
-    /// Writes an advice (and its outcome, if measured) into the store.
-    fn persist(&mut self, a: &BusAdvice, o: Option<&Outcome>) {
+    /// Writes an advice (once), with its outcome or horizon label if given.
+    fn persist(&mut self, p: &mut Pending, o: Option<&Outcome>, h: Option<(&Horizon, bool)>) {
         let Some(store) = self.store.as_mut() else { return };
-        let Ok(advice) = a.to_protocol() else {
+        let Ok(advice) = p.advice.to_protocol() else {
             self.totals.bad_payloads += 1;
             return;
         };
-        let r = store.insert_advice(&advice, a.answer(), ms_now()).and_then(|_| match o {
-            Some(o) => store.insert_outcome(o, ms_now()).map(|_| ()),
-            None => Ok(()),
-        });
+        let mut r = Ok(());
+        if !p.stored {
+            r = store.insert_advice(&advice, p.advice.answer(), ms_now()).map(|_| ());
+            p.stored = r.is_ok();
+        }
+        if let (Ok(()), Some(o)) = (&r, o) {
+            r = store.insert_outcome(o, ms_now()).map(|_| ());
+        }
+        if let (Ok(()), Some((h, good))) = (&r, h) {
+            r = store.insert_horizon(h, good, ms_now()).map(|_| ());
+        }
         if let Err(e) = r {
             self.store_error(&e);
         }
@@ -138,40 +162,81 @@ impl Evaluator {
         } else {
             self.totals.llm += 1;
         }
-        self.pending.insert(a.advice_id, Pending { advice: *a, since: Instant::now() });
+        self.pending.insert(a.advice_id, Pending { advice: *a, since: Instant::now(), stored: false });
     }
 
     fn on_outcome(&mut self, b: &BusOutcome) {
         let o = Outcome::from(b);
-        let Some(p) = self.pending.remove(&o.advice_id) else {
+        let Some(mut p) = self.pending.remove(&o.advice_id) else {
             self.totals.unknown_outcomes += 1;
             debug!(advice = o.advice_id, "outcome of an advice this evaluator did not see");
             return;
         };
         self.totals.measured += 1;
-        let effective = o.reward_after > o.reward_before && !o.refused;
-        if effective {
+        if o.reward_after > o.reward_before && !o.refused {
             self.totals.effective += 1;
         }
-        self.persist(&p.advice, Some(&o));
-        debug!(
-            advice = o.advice_id,
-            trigger = o.trigger_id,
-            before = o.reward_before,
-            after = o.reward_after,
-            refused = o.refused,
-            effective,
-            "outcome"
-        );
-        if effective || p.advice.round >= self.cfg.feedback.max_correction_rounds {
+        self.persist(&mut p, Some(&o), None);
+        debug!(advice = o.advice_id, before = o.reward_before, after = o.reward_after, refused = o.refused, "outcome");
+        // The label comes with the horizon.
+        self.pending.insert(o.advice_id, p);
+    }
+
+    fn on_horizon(&mut self, b: &BusHorizon) {
+        let h = match Horizon::try_from(b) {
+            Ok(h) => h,
+            Err(_) => {
+                self.totals.bad_payloads += 1;
+                return;
+            }
+        };
+        // The advice of this trigger that the MCU did not drive is superseded.
+        let others: Vec<u32> = self
+            .pending
+            .iter()
+            .filter(|(id, p)| p.advice.trigger_id == h.trigger_id && **id != h.advice_id)
+            .map(|(id, _)| *id)
+            .collect();
+        for id in others {
+            if let Some(mut p) = self.pending.remove(&id) {
+                self.totals.superseded += 1;
+                self.persist(&mut p, None, None);
+            }
+        }
+        if h.advice_id == 0 {
+            self.totals.unadvised_horizons += 1;
             return;
         }
-        let Some((trigger, _)) = self.triggers.get(&o.trigger_id) else {
+        let Some(mut p) = self.pending.remove(&h.advice_id) else {
+            self.totals.unknown_horizons += 1;
+            return;
+        };
+        let good = label(&h, &self.labels);
+        self.totals.labelled += 1;
+        self.totals.good += u64::from(good);
+        self.persist(&mut p, None, Some((&h, good)));
+        debug!(advice = h.advice_id, trigger = h.trigger_id, good, progress_mm = h.progress_mm, "horizon");
+        if !hybridnav_advice::wants_correction(h.situation, good)
+            || p.advice.round >= self.cfg.feedback.max_correction_rounds
+        {
+            return;
+        }
+        let Some((trigger, _)) = self.triggers.get(&h.trigger_id) else {
             self.totals.no_trigger += 1;
             return;
         };
+        let o = BusOutcome {
+            t_us: 0,
+            advice_id: h.advice_id,
+            trigger_id: h.trigger_id,
+            reward_before: 0.0,
+            reward_after: h.reward,
+            steps_active: 0,
+            refused: 0,
+            _pad: 0,
+        };
         let c =
-            BusCorrection { trigger: *trigger, advice: p.advice, outcome: *b, round: p.advice.round + 1, _pad: [0; 7] };
+            BusCorrection { trigger: *trigger, advice: p.advice, outcome: o, round: p.advice.round + 1, _pad: [0; 7] };
         match self.corrections.publish(&c, 0) {
             Ok(_) => self.totals.corrections += 1,
             Err(e) => warn!(error = %e, "correction request not published"),
@@ -191,9 +256,9 @@ impl Evaluator {
         let expired: Vec<u32> =
             self.pending.iter().filter(|(_, p)| p.since.elapsed() > timeout).map(|(id, _)| *id).collect();
         for id in expired {
-            if let Some(p) = self.pending.remove(&id) {
+            if let Some(mut p) = self.pending.remove(&id) {
                 self.totals.timed_out += 1;
-                self.persist(&p.advice, None);
+                self.persist(&mut p, None, None);
             }
         }
         let keep = timeout * 3;
@@ -216,7 +281,7 @@ impl Evaluator {
                 self.window.under_advice as f32 / self.window.telemetry as f32
             },
             triggers_per_min: self.window.triggers as f32 * 60.0 / secs,
-            effectiveness: if t.measured == 0 { 0.0 } else { t.effective as f32 / t.measured as f32 },
+            effectiveness: if t.labelled == 0 { 0.0 } else { t.good as f32 / t.labelled as f32 },
             window_s: secs,
         };
         if let Err(e) = self.dependence.publish(&d, 0) {
@@ -246,6 +311,11 @@ impl Evaluator {
             ("fallback", t.fallback),
             ("measured", t.measured),
             ("effective", t.effective),
+            ("labelled", t.labelled),
+            ("good", t.good),
+            ("superseded", t.superseded),
+            ("unadvised_horizons", t.unadvised_horizons),
+            ("unknown_horizons", t.unknown_horizons),
             ("corrections", t.corrections),
             ("timed_out", t.timed_out),
             ("unknown_outcomes", t.unknown_outcomes),
@@ -267,6 +337,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
     let outcomes: Subscriber<topic::Outcome> = bus.subscriber()?;
     let telemetry: Subscriber<topic::Telemetry> = bus.subscriber()?;
     let triggers: Subscriber<topic::Trigger> = bus.subscriber()?;
+    let horizons: Subscriber<topic::Horizon> = bus.subscriber()?;
     let mut health = Health::new(&bus, "feedback-evaluator", Duration::from_millis(cfg.bus.heartbeat_ms))?;
     let mut report = Every::new(Duration::from_secs(cfg.feedback.report_every_s));
     report.ready();
@@ -277,6 +348,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         dependence: bus.publisher()?,
         triggers: HashMap::new(),
         pending: HashMap::new(),
+        labels: LabelRules::default(),
         totals: Totals::default(),
         window: Window::default(),
         window_start: Instant::now(),
@@ -290,6 +362,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         attach(outcomes.listener())?,
         attach(telemetry.listener())?,
         attach(triggers.listener())?,
+        attach(horizons.listener())?,
     ];
     info!(namespace = %ev.cfg.bus.namespace, store = %ev.cfg.rag.path, "feedback-evaluator starting");
     while !shutdown.requested() {
@@ -301,10 +374,12 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         let mut buf_t = Vec::new();
         let mut buf_a = Vec::new();
         let mut buf_o = Vec::new();
+        let mut buf_h = Vec::new();
         let mut failed = false;
         failed |= triggers.drain(|_, t| buf_t.push(*t)).is_err();
         failed |= advice.drain(|_, a| buf_a.push(*a)).is_err();
         failed |= outcomes.drain(|_, o| buf_o.push(*o)).is_err();
+        failed |= horizons.drain(|_, h| buf_h.push(*h)).is_err();
         failed |= telemetry.drain(|_, t| ev.on_telemetry(t)).is_err();
         if failed {
             warn!("bus receive failed");
@@ -312,6 +387,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         buf_t.iter().for_each(|t| ev.on_trigger(t));
         buf_a.iter().for_each(|a| ev.on_advice(a));
         buf_o.iter().for_each(|o| ev.on_outcome(o));
+        buf_h.iter().for_each(|h| ev.on_horizon(h));
         ev.prune();
         ev.ensure_store();
         if report.ready() {
@@ -319,7 +395,10 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         }
         if health.due() {
             let mut c = ev.counters();
-            c.push(("bus_lost", advice.lost() + outcomes.lost() + telemetry.lost() + triggers.lost()));
+            c.push((
+                "bus_lost",
+                advice.lost() + outcomes.lost() + telemetry.lost() + triggers.lost() + horizons.lost(),
+            ));
             let s = if ev.store.is_some() && ev.totals.store_errors == 0 { state::OK } else { state::DEGRADED };
             health.beat(s, &c);
         }

@@ -72,6 +72,37 @@ pub struct Generation {
     pub elapsed: Duration,
 }
 
+/// A choice among candidate answers by the model's own probabilities.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scored {
+    /// Index of the most probable candidate.
+    pub best: usize,
+    /// Log-probability of each candidate's first token (they all differ).
+    pub logprobs: Vec<f32>,
+    /// Best minus second-best log-probability (infinite with one candidate).
+    pub margin: f32,
+    /// Tokens of the rendered prompt.
+    pub prompt_tokens: usize,
+    /// Of which came from the prefix cache.
+    pub cached_tokens: usize,
+    /// Time spent.
+    pub elapsed: Duration,
+}
+
+/// The log-probability of each token in `ids` under `logits` (a log-softmax
+/// over the whole vocabulary), the best index and its margin over the next.
+pub fn rank(logits: &[f32], ids: &[usize]) -> Option<(usize, Vec<f32>, f32)> {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !max.is_finite() || ids.is_empty() {
+        return None;
+    }
+    let lse = max + logits.iter().map(|l| (l - max).exp()).sum::<f32>().ln();
+    let lp: Vec<f32> = ids.iter().map(|i| logits.get(*i).map_or(f32::NEG_INFINITY, |l| l - lse)).collect();
+    let best = (0..lp.len()).max_by(|a, b| lp[*a].total_cmp(&lp[*b]))?;
+    let second = lp.iter().enumerate().filter(|(i, _)| *i != best).map(|(_, v)| *v).fold(f32::NEG_INFINITY, f32::max);
+    Some((best, lp.clone(), lp[best] - second))
+}
+
 /// What the worker asks an engine (a trait so the worker's queueing and
 /// fallback logic can be unit-tested without a model).
 pub trait Engine {
@@ -86,6 +117,18 @@ pub trait Engine {
         grammar: &str,
         deadline: Instant,
     ) -> Result<Generation, EngineError>;
+    /// Ranks the candidate continuations of `prefill` by the model's
+    /// probability of their first token, after one evaluation of the prompt.
+    /// `Ok(None)` when their first tokens do not tell them apart (the caller
+    /// generates instead).
+    fn score(
+        &mut self,
+        prefix: &str,
+        tail: &str,
+        prefill: &str,
+        continuations: &[String],
+        deadline: Instant,
+    ) -> Result<Option<Scored>, EngineError>;
     /// Computes and keeps the KV state of a prefix ahead of time.
     fn warm(&mut self, prefix: &str) -> Result<(), EngineError>;
     /// Whether a prefix's KV state is kept.
@@ -328,6 +371,61 @@ impl Engine for LlamaEngine {
             generated,
             elapsed: started.elapsed(),
         })
+    }
+
+    fn score(
+        &mut self,
+        prefix: &str,
+        tail: &str,
+        prefill: &str,
+        continuations: &[String],
+        deadline: Instant,
+    ) -> Result<Option<Scored>, EngineError> {
+        let started = Instant::now();
+        let (rp, rt) = self.render(prefix, tail);
+        let head = format!("{rt}{prefill}");
+        let tail_tokens = self.tokenize(&head, false);
+        if tail_tokens.is_empty() {
+            return Err(llama("empty prompt tail"));
+        }
+        // Each candidate's first token, where the joint tokenisation keeps the
+        // prompt's tokens intact and the first tokens all differ.
+        let mut firsts: Vec<usize> = Vec::with_capacity(continuations.len());
+        for c in continuations {
+            let toks = self.tokenize(&format!("{head}{c}"), false);
+            if toks.len() <= tail_tokens.len() || toks[..tail_tokens.len()] != tail_tokens[..] {
+                return Ok(None);
+            }
+            let id = usize::try_from(toks[tail_tokens.len()].0).map_err(llama)?;
+            if firsts.contains(&id) {
+                return Ok(None);
+            }
+            firsts.push(id);
+        }
+        let (n_prefix, cached) = self.load_prefix(&rp)?;
+        if n_prefix + tail_tokens.len() + 1 >= self.cfg.context as usize {
+            return Err(llama("prompt does not fit the context"));
+        }
+        let estimate = Duration::from_micros((tail_tokens.len() as f64 * self.tail_us_per_token) as u64);
+        if Instant::now() + estimate > deadline {
+            return Err(EngineError::Deadline(started.elapsed()));
+        }
+        let t_tail = Instant::now();
+        self.decode(&tail_tokens, n_prefix, true, Some((deadline, started)))?;
+        let per = t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64;
+        self.tail_us_per_token = 0.8 * self.tail_us_per_token + 0.2 * per;
+        // The prefix's cached state no longer matches sequence 0 past the
+        // prefix; the next request drops the tail (load_prefix) as usual.
+        let logits = self.ctx.get_logits_ith(-1);
+        let (best, logprobs, margin) = rank(logits, &firsts).ok_or_else(|| llama("no finite logits"))?;
+        Ok(Some(Scored {
+            best,
+            logprobs,
+            margin,
+            prompt_tokens: n_prefix + tail_tokens.len(),
+            cached_tokens: if cached { n_prefix } else { 0 },
+            elapsed: started.elapsed(),
+        }))
     }
 
     fn warm(&mut self, prefix: &str) -> Result<(), EngineError> {

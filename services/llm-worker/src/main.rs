@@ -81,6 +81,8 @@ struct Stats {
     no_model: AtomicU64,
     invalid: AtomicU64,
     model_error: AtomicU64,
+    margin: AtomicU64,
+    provisional: AtomicU64,
     bad_requests: AtomicU64,
     publish_errors: AtomicU64,
     queue_max: AtomicU64,
@@ -101,12 +103,14 @@ impl Stats {
             FallbackReason::NoModel => &self.no_model,
             FallbackReason::Invalid => &self.invalid,
             FallbackReason::ModelError => &self.model_error,
+            FallbackReason::Margin => &self.margin,
+            FallbackReason::Anytime => &self.provisional,
         };
         c.fetch_add(1, Ordering::Relaxed);
     }
 
     fn fallbacks(&self) -> u64 {
-        [&self.expired, &self.deadline, &self.no_model, &self.invalid, &self.model_error]
+        [&self.expired, &self.deadline, &self.no_model, &self.invalid, &self.model_error, &self.margin]
             .iter()
             .map(|c| c.load(Ordering::Relaxed))
             .sum()
@@ -123,6 +127,8 @@ impl Stats {
             ("fb_no_model", g(&self.no_model)),
             ("fb_invalid", g(&self.invalid)),
             ("fb_model_error", g(&self.model_error)),
+            ("fb_margin", g(&self.margin)),
+            ("provisional", g(&self.provisional)),
             ("bad_requests", g(&self.bad_requests)),
             ("publish_errors", g(&self.publish_errors)),
             ("queue_max", g(&self.queue_max)),
@@ -170,6 +176,7 @@ fn publish(p: &mut Publisher<topic::Advice>, job: &Job, d: &Decision, stats: &St
     let situation = Situation::from_index(usize::from(job.req.header.trigger.situation))
         .unwrap_or(Situation::NavigationOptimization);
     let mut b = BusAdvice::new(&d.advice, situation, &d.answer, d.reason);
+    b.margin = d.margin.unwrap_or(f32::NAN);
     if let Some(g) = &d.generation {
         b.model_us = g.elapsed.as_micros() as u32;
         stats.model_ms_max.fetch_max(g.elapsed.as_millis() as u64, Ordering::Relaxed);
@@ -207,7 +214,7 @@ fn inference(
     let mut advice: Publisher<topic::Advice> = bus.publisher()?;
     let mut engine = load_engine(&llm);
     stats.model_state.store(if engine.is_some() { 1 } else { 2 }, Ordering::Relaxed);
-    let margin = Duration::from_millis(llm.deadline_margin_ms);
+    let rules_delay = Duration::from_millis(llm.rules_delay_ms);
     let mut to_warm: Vec<String> = prefixes().into_iter().map(|(_, _, _, p)| p).collect();
     while !shutdown.requested() {
         let idle = if to_warm.is_empty() || engine.is_none() { Duration::from_millis(100) } else { Duration::ZERO };
@@ -225,7 +232,13 @@ fn inference(
             continue;
         };
         let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-        let d = decide(engine.as_mut().map(|e| e as &mut dyn Engine), &job.req, margin, id);
+        if engine.is_none() && !rules_delay.is_zero() {
+            // The rules at the model's latency (llm.rules_delay_ms): an ablation.
+            if let Some(left) = (job.received + rules_delay).checked_duration_since(Instant::now()) {
+                std::thread::sleep(left);
+            }
+        }
+        let d = decide(engine.as_mut().map(|e| e as &mut dyn Engine), &job.req, &llm, id);
         if let Some(e) = engine.as_ref() {
             stats.prefix_hits.store(e.hits, Ordering::Relaxed);
             stats.prefix_misses.store(e.misses, Ordering::Relaxed);
@@ -239,6 +252,14 @@ fn inference(
         }
     }
     Ok(())
+}
+
+/// Whether a request gets a provisional rules answer first (`llm.anytime`):
+/// first answers of the listed situations, unless the rules answer anyway.
+fn anytime(cfg: &LlmConfig, req: &PromptRequest) -> bool {
+    req.header.round == 0
+        && !cfg.fallback_only
+        && Situation::from_index(usize::from(req.header.trigger.situation)).is_some_and(|s| cfg.is_anytime(s))
 }
 
 fn run(cfg: Config) -> anyhow::Result<()> {
@@ -276,7 +297,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         }
         for job in queue.take_expired(margin) {
             let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-            match decide(None, &job.req, margin, id) {
+            match decide(None, &job.req, &cfg.llm, id) {
                 Some(d) => publish(&mut advice, &job, &d, &stats),
                 None => {
                     stats.bad_requests.fetch_add(1, Ordering::Relaxed);
@@ -292,13 +313,20 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                     if worker::deadline_of(&job.req, margin).is_none() {
                         // Already too late: the fallback answers now, the queue never sees it.
                         let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-                        match decide(None, &job.req, margin, id) {
+                        match decide(None, &job.req, &cfg.llm, id) {
                             Some(d) => publish(&mut advice, &job, &d, &stats),
                             None => {
                                 stats.bad_requests.fetch_add(1, Ordering::Relaxed);
                             }
                         }
                         continue;
+                    }
+                    if anytime(&cfg.llm, &job.req) {
+                        // The rules answer now; the model's answer follows as the final one.
+                        let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+                        if let Some(d) = worker::provisional(&job.req, id) {
+                            publish(&mut advice, &job, &d, &stats);
+                        }
                     }
                     let n = queue.push(job) as u64;
                     stats.queue_max.fetch_max(n, Ordering::Relaxed);
@@ -388,8 +416,7 @@ fn bench(
         let req = PromptRequest { header, prompt: p.text(), prefill: g.prefill, grammar: g.rest };
         let was_warm = engine.is_warm(&p.prefix);
         let started = Instant::now();
-        let d = decide(Some(&mut engine), &req, Duration::from_millis(cfg.llm.deadline_margin_ms), i as u32)
-            .context("sample trigger does not decode")?;
+        let d = decide(Some(&mut engine), &req, &cfg.llm, i as u32).context("sample trigger does not decode")?;
         let us = started.elapsed().as_micros() as u64;
         if was_warm {
             warm.record(us)?

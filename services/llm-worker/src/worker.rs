@@ -9,8 +9,9 @@
 //! its [`FallbackReason`].
 
 use crate::engine::{Engine, EngineError, Generation};
-use hybridnav_advice::{fallback, parse, to_advice};
+use hybridnav_advice::{Answer, candidates, fallback, parse, to_advice};
 use hybridnav_bus::{FallbackReason, PromptRequest, now_ns};
+use hybridnav_config::{Choice, LlmConfig};
 use hybridnav_protocol::{Advice, AdviceSource, Trigger};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -119,19 +120,34 @@ pub struct Decision {
     pub reason: FallbackReason,
     /// What the model did, if it ran.
     pub generation: Option<Generation>,
-    /// The model's rejected answer, when `reason` is `Invalid`.
+    /// The model's answer that was not used: rejected by validation
+    /// (`Invalid`) or below the margin threshold (`Margin`).
     pub rejected: Option<String>,
+    /// The model's log-probability margin, when it chose by scoring.
+    pub margin: Option<f32>,
 }
 
-fn fallback_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason) -> Decision {
+fn rules_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason, source: AdviceSource) -> Decision {
     let a = fallback(t);
     Decision {
-        advice: to_advice(t, &a, advice_id, round, AdviceSource::Fallback),
+        advice: to_advice(t, &a, advice_id, round, source),
         answer: a.text(),
         reason,
         generation: None,
         rejected: None,
+        margin: None,
     }
+}
+
+fn fallback_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason) -> Decision {
+    rules_decision(t, round, advice_id, reason, AdviceSource::Fallback)
+}
+
+/// The provisional answer of anytime advice: the rules' at once, source `rules`.
+/// `None` for a request whose trigger does not decode.
+pub fn provisional(req: &PromptRequest, advice_id: u32) -> Option<Decision> {
+    let t = Trigger::try_from(&req.header.trigger).ok()?;
+    Some(rules_decision(&t, req.header.round, advice_id, FallbackReason::Anytime, AdviceSource::Rules))
 }
 
 /// The deadline of a request as an `Instant`, `margin` earlier; `None` if passed.
@@ -146,18 +162,25 @@ pub fn deadline_of(req: &PromptRequest, margin: Duration) -> Option<Instant> {
 pub fn decide(
     engine: Option<&mut dyn Engine>,
     req: &PromptRequest,
-    margin: Duration,
+    cfg: &LlmConfig,
     advice_id: u32,
 ) -> Option<Decision> {
     let t = Trigger::try_from(&req.header.trigger).ok()?;
     let round = req.header.round;
-    let Some(deadline) = deadline_of(req, margin) else {
+    let Some(deadline) = deadline_of(req, Duration::from_millis(cfg.deadline_margin_ms)) else {
         return Some(fallback_decision(&t, round, advice_id, FallbackReason::Expired));
     };
     let Some(engine) = engine else {
         return Some(fallback_decision(&t, round, advice_id, FallbackReason::NoModel));
     };
     let source = if round == 0 { AdviceSource::Llm } else { AdviceSource::Correction };
+    // Corrections generate: their grammar excludes the answer that failed.
+    if cfg.choice == Choice::Score
+        && round == 0
+        && let Some(d) = score_choice(engine, req, &t, deadline, cfg, advice_id)
+    {
+        return Some(d);
+    }
     Some(match engine.answer(req.prefix(), req.tail(), &req.prefill, &req.grammar, deadline) {
         Ok(g) => match parse(&t, &g.text) {
             Ok(a) => Decision {
@@ -166,6 +189,7 @@ pub fn decide(
                 reason: FallbackReason::None,
                 generation: Some(g),
                 rejected: None,
+                margin: None,
             },
             Err(_) => {
                 let mut d = fallback_decision(&t, round, advice_id, FallbackReason::Invalid);
@@ -174,8 +198,63 @@ pub fn decide(
                 d
             }
         },
-        Err(EngineError::Deadline(_)) => fallback_decision(&t, round, advice_id, FallbackReason::Deadline),
-        Err(EngineError::Llama(_)) => fallback_decision(&t, round, advice_id, FallbackReason::ModelError),
+        Err(e) => engine_failed(&t, round, advice_id, &e),
+    })
+}
+
+fn engine_failed(t: &Trigger, round: u8, advice_id: u32, e: &EngineError) -> Decision {
+    let reason = match e {
+        EngineError::Deadline(_) => FallbackReason::Deadline,
+        EngineError::Llama(_) => FallbackReason::ModelError,
+    };
+    fallback_decision(t, round, advice_id, reason)
+}
+
+/// The model's choice among the candidate answers that pass validation, by
+/// its probabilities after one evaluation of the prompt; the rules answer
+/// when its margin is below the situation's threshold. `None` when the
+/// candidates cannot be told apart by their first token (then it generates).
+fn score_choice(
+    engine: &mut dyn Engine,
+    req: &PromptRequest,
+    t: &Trigger,
+    deadline: Instant,
+    cfg: &LlmConfig,
+    advice_id: u32,
+) -> Option<Decision> {
+    let cands: Vec<Answer> = candidates(t).into_iter().filter(|a| parse(t, &a.text()).is_ok()).collect();
+    let conts: Vec<String> =
+        cands.iter().map(|a| a.text().strip_prefix(req.prefill.as_str()).map(str::to_string)).collect::<Option<_>>()?;
+    if conts.is_empty() {
+        return None;
+    }
+    let sc = match engine.score(req.prefix(), req.tail(), &req.prefill, &conts, deadline) {
+        Ok(Some(sc)) => sc,
+        Ok(None) => return None,
+        Err(e) => return Some(engine_failed(t, 0, advice_id, &e)),
+    };
+    let chosen = cands.get(sc.best)?;
+    let generation = Generation {
+        text: chosen.text(),
+        prompt_tokens: sc.prompt_tokens,
+        cached_tokens: sc.cached_tokens,
+        generated: 0,
+        elapsed: sc.elapsed,
+    };
+    if cfg.margin_for(t.situation()).is_some_and(|th| sc.margin < th) {
+        let mut d = fallback_decision(t, 0, advice_id, FallbackReason::Margin);
+        d.rejected = Some(chosen.text());
+        d.generation = Some(generation);
+        d.margin = Some(sc.margin);
+        return Some(d);
+    }
+    Some(Decision {
+        advice: to_advice(t, chosen, advice_id, 0, AdviceSource::Llm),
+        answer: chosen.text(),
+        reason: FallbackReason::None,
+        generation: Some(generation),
+        rejected: None,
+        margin: Some(sc.margin),
     })
 }
 
@@ -190,6 +269,8 @@ mod tests {
     struct Scripted {
         reply: Result<String, &'static str>,
         calls: usize,
+        /// Log-probabilities of the candidates, for `score`; `None`: cannot score.
+        scores: Option<Vec<f32>>,
     }
 
     impl Engine for Scripted {
@@ -207,6 +288,29 @@ mod tests {
                 Err(e) => Err(EngineError::Llama(e.to_string())),
             }
         }
+        fn score(
+            &mut self,
+            _: &str,
+            _: &str,
+            _: &str,
+            c: &[String],
+            _: Instant,
+        ) -> Result<Option<crate::engine::Scored>, EngineError> {
+            self.calls += 1;
+            let Some(lp) = self.scores.clone() else { return Ok(None) };
+            assert_eq!(lp.len(), c.len(), "{c:?}");
+            let ids: Vec<usize> = (0..lp.len()).collect();
+            let (best, logprobs, margin) = crate::engine::rank(&lp, &ids).unwrap();
+            let _ = logprobs;
+            Ok(Some(crate::engine::Scored {
+                best,
+                logprobs: lp,
+                margin,
+                prompt_tokens: 10,
+                cached_tokens: 8,
+                elapsed: Duration::from_millis(1),
+            }))
+        }
         fn warm(&mut self, _: &str) -> Result<(), EngineError> {
             Ok(())
         }
@@ -216,6 +320,10 @@ mod tests {
         fn token_counts(&self, _: &str, _: &str) -> (usize, usize) {
             (0, 0)
         }
+    }
+
+    fn cfg(margin_ms: u64) -> LlmConfig {
+        LlmConfig { deadline_margin_ms: margin_ms, choice: Choice::Generate, ..LlmConfig::default() }
     }
 
     fn request(s: Situation, round: u8, deadline_in: i64) -> PromptRequest {
@@ -237,39 +345,63 @@ mod tests {
 
     #[test]
     fn the_model_answers_when_valid_and_in_time() {
-        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0 };
-        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, 500), Duration::ZERO, 1).unwrap();
+        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None };
+        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, 500), &cfg(0), 1).unwrap();
         assert_eq!(d.reason, FallbackReason::None);
         assert_eq!(d.advice.source, AdviceSource::Llm);
         assert_eq!(d.advice.actions.as_slice(), &[Action::Left]);
-        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 1, 500), Duration::ZERO, 2).unwrap();
+        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 1, 500), &cfg(0), 2).unwrap();
         assert_eq!(d.advice.source, AdviceSource::Correction);
         assert_eq!(d.advice.round, 1);
+    }
+
+    #[test]
+    fn scoring_picks_the_most_probable_valid_candidate_and_the_margin_gates_it() {
+        let mut req = request(Situation::HighRiskAvoidance, 0, 500);
+        req.prefill = "{\"action\":\"".into();
+        // Front close: the valid candidates are left, right, stop.
+        let mut e = Scripted { reply: Err("unused"), calls: 0, scores: Some(vec![-3.0, -0.5, -2.0]) };
+        let mut c = cfg(0);
+        c.choice = Choice::Score;
+        let d = decide(Some(&mut e), &req, &c, 1).unwrap();
+        assert_eq!((d.reason, d.advice.source), (FallbackReason::None, AdviceSource::Llm));
+        assert_eq!(d.advice.actions.as_slice(), &[Action::Right]);
+        assert!((d.margin.unwrap() - 1.5).abs() < 1e-6);
+        // Below the calibrated margin, the rules answer (left, the more open side).
+        c.min_margin.insert("high_risk_avoidance".into(), 2.0);
+        let d = decide(Some(&mut e), &req, &c, 2).unwrap();
+        assert_eq!((d.reason, d.advice.source), (FallbackReason::Margin, AdviceSource::Fallback));
+        assert_eq!(d.advice.actions.as_slice(), &[Action::Left]);
+        assert_eq!(d.rejected.as_deref(), Some(r#"{"action":"right"}"#));
+        // An engine that cannot tell the candidates apart generates instead.
+        let mut e = Scripted { reply: Ok(r#"{"action":"stop"}"#.into()), calls: 0, scores: None };
+        let d = decide(Some(&mut e), &req, &c, 3).unwrap();
+        assert_eq!((d.advice.actions.as_slice(), d.margin), (&[Action::Stop][..], None));
+        assert_eq!(e.calls, 2, "score, then answer");
     }
 
     #[test]
     fn every_failure_is_answered_by_the_fallback_with_its_reason() {
         let req = request(Situation::HighRiskAvoidance, 0, 500);
         // Unsafe answer (front is close): rejected by validation.
-        let mut e = Scripted { reply: Ok(r#"{"action":"forward"}"#.into()), calls: 0 };
-        let d = decide(Some(&mut e), &req, Duration::ZERO, 1).unwrap();
+        let mut e = Scripted { reply: Ok(r#"{"action":"forward"}"#.into()), calls: 0, scores: None };
+        let d = decide(Some(&mut e), &req, &cfg(0), 1).unwrap();
         assert_eq!((d.reason, d.advice.source), (FallbackReason::Invalid, AdviceSource::Fallback));
         assert_eq!(d.rejected.as_deref(), Some(r#"{"action":"forward"}"#));
-        let mut e = Scripted { reply: Err("deadline"), calls: 0 };
-        assert_eq!(decide(Some(&mut e), &req, Duration::ZERO, 1).unwrap().reason, FallbackReason::Deadline);
-        let mut e = Scripted { reply: Err("boom"), calls: 0 };
-        assert_eq!(decide(Some(&mut e), &req, Duration::ZERO, 1).unwrap().reason, FallbackReason::ModelError);
-        assert_eq!(decide(None, &req, Duration::ZERO, 1).unwrap().reason, FallbackReason::NoModel);
+        let mut e = Scripted { reply: Err("deadline"), calls: 0, scores: None };
+        assert_eq!(decide(Some(&mut e), &req, &cfg(0), 1).unwrap().reason, FallbackReason::Deadline);
+        let mut e = Scripted { reply: Err("boom"), calls: 0, scores: None };
+        assert_eq!(decide(Some(&mut e), &req, &cfg(0), 1).unwrap().reason, FallbackReason::ModelError);
+        assert_eq!(decide(None, &req, &cfg(0), 1).unwrap().reason, FallbackReason::NoModel);
     }
 
     #[test]
     fn an_expired_request_never_reaches_the_model() {
-        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0 };
-        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, -1), Duration::ZERO, 1).unwrap();
+        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None };
+        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, -1), &cfg(0), 1).unwrap();
         assert_eq!(d.reason, FallbackReason::Expired);
         // The margin counts: 100 ms left, 200 ms margin.
-        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, 100), Duration::from_millis(200), 1)
-            .unwrap();
+        let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, 100), &cfg(200), 1).unwrap();
         assert_eq!(d.reason, FallbackReason::Expired);
         assert_eq!(e.calls, 0);
     }

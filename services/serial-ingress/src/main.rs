@@ -4,7 +4,7 @@
 //! `[serial]`, `--port` overrides; raw 8N1, no flow control, exclusive), decodes
 //! frames with the protocol's streaming decoder and publishes them on the bus
 //! (Telemetry → `telemetry`, Trigger → `trigger`, Outcome → `outcome`,
-//! Hello/Heartbeat → `mcu`), and writes every Advice from the bus back as a frame.
+//! Horizon → `horizon`, Hello/Heartbeat → `mcu`), and writes every Advice from the bus back as a frame.
 //!
 //! * **The port disappears** (USB-serial unplugged, pty closed: a read of 0 bytes
 //!   or an I/O error): logged, then reopened with a backoff doubling from
@@ -23,7 +23,8 @@
 use anyhow::Context;
 use clap::Parser;
 use hybridnav_bus::{
-    Bus, BusAdvice, BusMcuStatus, BusOutcome, BusTelemetry, BusTrigger, Publisher, Subscriber, now_ns, topic,
+    Bus, BusAdvice, BusHorizon, BusMcuStatus, BusOutcome, BusTelemetry, BusTrigger, Publisher, Subscriber, now_ns,
+    topic,
 };
 use hybridnav_capture::{CaptureWriter, Direction};
 use hybridnav_config::Config;
@@ -60,6 +61,7 @@ struct Counters {
     telemetry: u64,
     triggers: u64,
     outcomes: u64,
+    horizons: u64,
     mcu: u64,
     unexpected: u64,
     advice_out: u64,
@@ -81,6 +83,7 @@ struct Ingress {
     telemetry: Publisher<topic::Telemetry>,
     trigger: Publisher<topic::Trigger>,
     outcome: Publisher<topic::Outcome>,
+    horizon: Publisher<topic::Horizon>,
     mcu: Publisher<topic::Mcu>,
     advice: Subscriber<topic::Advice>,
     health: Health,
@@ -109,6 +112,10 @@ impl Ingress {
             Message::Outcome(o) => {
                 c.outcomes += 1;
                 self.outcome.publish(&BusOutcome::from(o), origin_ns)
+            }
+            Message::Horizon(h) => {
+                c.horizons += 1;
+                self.horizon.publish(&BusHorizon::from(h), origin_ns)
             }
             Message::Hello(h) => {
                 c.mcu += 1;
@@ -214,6 +221,7 @@ impl Ingress {
         let undelivered = self.telemetry.undelivered()
             + self.trigger.undelivered()
             + self.outcome.undelivered()
+            + self.horizon.undelivered()
             + self.mcu.undelivered();
         let counters = [
             ("bytes_in", st.bytes),
@@ -226,6 +234,7 @@ impl Ingress {
             ("telemetry", c.telemetry),
             ("triggers", c.triggers),
             ("outcomes", c.outcomes),
+            ("horizons", c.horizons),
             ("mcu", c.mcu + c.unexpected),
             ("advice_out", c.advice_out),
             ("advice_dropped", c.advice_dropped),
@@ -330,6 +339,7 @@ async fn run(cfg: Config, cli: Cli) -> anyhow::Result<()> {
         telemetry: bus.publisher()?,
         trigger: bus.publisher()?,
         outcome: bus.publisher()?,
+        horizon: bus.publisher()?,
         mcu: bus.publisher()?,
         advice: bus.subscriber()?,
         health: Health::new(&bus, "serial-ingress", Duration::from_millis(cfg.bus.heartbeat_ms))?,

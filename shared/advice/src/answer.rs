@@ -1,11 +1,13 @@
 //! Parsing and validating an answer, and turning it into a protocol Advice.
 //!
 //! Validation, on top of the grammar (which a different model or a bug could
-//! bypass): the JSON has exactly the situation's key; action names are known and
-//! the first (or only) action is one the shield allows at the trigger; a Q
-//! adjustment answer has exactly one `raise`/`lower` per listed entry; the speed
-//! lies in [0.2, 1.0]. Anything else is an [`AnswerError`] and the fallback
-//! answers instead.
+//! bypass), checks the same limits: the JSON has exactly the situation's key;
+//! action names are known and every action is one the shield allows at the
+//! trigger; a Q adjustment answer has exactly one `raise`/`lower` per listed
+//! entry and never raises an entry that drives toward a close reading; ε and α
+//! move only in a direction the facts allow; the speed lies in [0.2, 1.0] and
+//! within the density's range. Anything else is an [`AnswerError`] and the
+//! fallback answers instead.
 //!
 //! From answer to advice (TTL = how long actions are driven, or the evaluation
 //! window of parameter advice):
@@ -15,12 +17,16 @@
 //! | `{"action":a}` (HighRisk) | actions [a] | 400 ms |
 //! | `{"action":a}` (Navigation) | actions [a] | 500 ms |
 //! | `{"actions":[..]}` | the sequence | 400 ms per action |
-//! | `{"adjust":["raise","lower",..]}` | ±0.5 to each listed Q entry, in order | 2 s |
-//! | `{"exploration":c}` | ε × 1.5 (+0.05) / × 0.5 / unchanged | 2 s |
-//! | `{"learning_rate":c}` | α × 1.5 / × 0.5 / unchanged | 2 s |
-//! | `{"speed":s}` | speed s | 2 s |
+//! | `{"adjust":["raise","lower",..]}` | ±0.5 to each listed Q entry, in order | 3 s (evaluation) |
+//! | `{"exploration":c}` | ε × 1.5 (+0.05) / × 0.5 / unchanged, lent for the TTL | 3 s |
+//! | `{"learning_rate":c}` | α × 1.5 / × 0.5 / unchanged, lent for the TTL | 3 s |
+//! | `{"speed":s}` | speed s, lent for the TTL | 3 s |
+//!
+//! An advised ε, α or speed holds for the TTL only; then the controller's own
+//! value returns (the firmware's controller docs).
 
 use crate::allowed_actions;
+use crate::facts::{changes_allowed, facts, speeds_allowed};
 use heapless::Vec as HVec;
 use hybridnav_protocol::{
     Action, Advice, AdviceSource, MAX_ADVICE_ACTIONS, MAX_Q_ADJUST, QAdjust, Situation, Trigger, TriggerContext,
@@ -40,7 +46,8 @@ pub enum Change {
 }
 
 impl Change {
-    fn name(self) -> &'static str {
+    /// The word in answers and grammars.
+    pub fn name(self) -> &'static str {
         match self {
             Change::Increase => "increase",
             Change::Decrease => "decrease",
@@ -120,9 +127,12 @@ pub enum AnswerError {
     /// A Q adjustment word other than `raise` or `lower`.
     #[error("adjustment {0:?} is not raise or lower")]
     Adjustment(String),
-    /// A speed outside [0.2, 1.0].
-    #[error("speed {0} outside [0.2, 1.0]")]
+    /// A speed outside [0.2, 1.0], or outside the range the density allows.
+    #[error("speed {0} outside the allowed range")]
     Speed(f32),
+    /// A parameter direction the stated facts rule out.
+    #[error("{0} goes against the stated facts")]
+    AgainstFacts(&'static str),
 }
 
 #[derive(Deserialize)]
@@ -142,6 +152,10 @@ struct ActionsJson {
 struct AdjustJson {
     adjust: Vec<String>,
 }
+
+/// How long parameter advice (ε, α, speed) holds, and the evaluation window of
+/// Q adjustments, ms: the firmware's `max_ttl_ms`.
+pub const PARAM_TTL_MS: u16 = 3000;
 
 /// The size of one `raise`/`lower` step on a Q-value.
 pub const Q_STEP: f32 = 0.5;
@@ -176,6 +190,10 @@ fn safe(t: &Trigger, a: Action) -> Result<Action, AnswerError> {
     if allowed_actions(t).contains(&a) { Ok(a) } else { Err(AnswerError::Unsafe(a.name())) }
 }
 
+fn with_facts(t: &Trigger, c: Change) -> Result<Change, AnswerError> {
+    if changes_allowed(t).contains(&c) { Ok(c) } else { Err(AnswerError::AgainstFacts(c.name())) }
+}
+
 /// Parses and validates the model's answer to `t`.
 pub fn parse(t: &Trigger, text: &str) -> Result<Answer, AnswerError> {
     let s = t.situation();
@@ -190,7 +208,9 @@ pub fn parse(t: &Trigger, text: &str) -> Result<Answer, AnswerError> {
                 return Err(AnswerError::SequenceLength(j.actions.len()));
             }
             let v = j.actions.iter().map(|n| action(n)).collect::<Result<Vec<_>, _>>()?;
-            safe(t, v[0])?;
+            for a in &v {
+                safe(t, *a)?;
+            }
             Ok(Answer::Actions(v))
         }
         TriggerContext::QTableEnhancement { low_q } => {
@@ -199,8 +219,10 @@ pub fn parse(t: &Trigger, text: &str) -> Result<Answer, AnswerError> {
                 return Err(AnswerError::SequenceLength(j.adjust.len()));
             }
             let mut v = Vec::new();
-            for (word, e) in j.adjust.iter().zip(low_q) {
+            let unsafe_entries = facts(t).unsafe_entries;
+            for ((word, e), bad) in j.adjust.iter().zip(low_q).zip(unsafe_entries) {
                 let delta = match word.as_str() {
+                    "raise" if bad => return Err(AnswerError::Unsafe(e.action.name())),
                     "raise" => Q_STEP,
                     "lower" => -Q_STEP,
                     _ => return Err(AnswerError::Adjustment(word.clone())),
@@ -210,21 +232,27 @@ pub fn parse(t: &Trigger, text: &str) -> Result<Answer, AnswerError> {
             Ok(Answer::Adjust(v))
         }
         TriggerContext::AdaptiveExploration { .. } => {
-            Ok(Answer::Exploration(json::<ExplorationJson>(s, text)?.exploration))
+            Ok(Answer::Exploration(with_facts(t, json::<ExplorationJson>(s, text)?.exploration)?))
         }
         TriggerContext::LearningRateOptimization { .. } => {
-            Ok(Answer::LearningRate(json::<LearningRateJson>(s, text)?.learning_rate))
+            Ok(Answer::LearningRate(with_facts(t, json::<LearningRateJson>(s, text)?.learning_rate)?))
         }
         TriggerContext::AdaptiveSpeed { .. } => {
             let v = json::<SpeedJson>(s, text)?.speed;
-            if v.is_finite() && (0.2..=1.0).contains(&v) { Ok(Answer::Speed(v)) } else { Err(AnswerError::Speed(v)) }
+            let tenths = (v * 10.0).round();
+            let allowed = speeds_allowed(t);
+            if v.is_finite() && (0.2..=1.0).contains(&v) && allowed.contains(&(tenths as u8)) {
+                Ok(Answer::Speed(v))
+            } else {
+                Err(AnswerError::Speed(v))
+            }
         }
     }
 }
 
 /// The advice an answer gives. `advice_id`, `round` and `source` identify it.
 pub fn to_advice(t: &Trigger, answer: &Answer, advice_id: u32, round: u8, source: AdviceSource) -> Advice {
-    let mut a = Advice { advice_id, trigger_id: t.id, round, source, ttl_ms: 2000, ..Advice::default() };
+    let mut a = Advice { advice_id, trigger_id: t.id, round, source, ttl_ms: PARAM_TTL_MS, ..Advice::default() };
     match answer {
         Answer::Action(x) => {
             let _ = a.actions.push(*x);
@@ -277,8 +305,10 @@ mod tests {
         assert_eq!((adv.trigger_id, adv.actions.as_slice(), adv.ttl_ms), (7, &[Action::Left][..], 400));
 
         let t = of(Situation::DeadlockResolution);
-        let a = parse(&t, r#"{"actions":["stop","left","forward"]}"#).unwrap();
+        let a = parse(&t, r#"{"actions":["stop","left","left"]}"#).unwrap();
         assert_eq!(to_advice(&t, &a, 1, 0, AdviceSource::Llm).ttl_ms, 1200);
+        // The front reads close: forward is refused at every step, not only the first.
+        assert_eq!(parse(&t, r#"{"actions":["left","left","forward"]}"#), Err(AnswerError::Unsafe("forward")));
 
         let t = of(Situation::QTableEnhancement);
         let a = parse(&t, r#"{"adjust":["raise","lower"]}"#).unwrap();
@@ -291,7 +321,8 @@ mod tests {
         let a = parse(&t, r#"{"exploration":"increase"}"#).unwrap();
         let e = to_advice(&t, &a, 1, 0, AdviceSource::Llm).epsilon.unwrap();
         assert!((e - 0.5).abs() < 1e-6, "0.3 * 1.5 + 0.05 = {e}");
-        let a = parse(&t, r#"{"exploration":"decrease"}"#).unwrap();
+        // (to_advice itself does not check the facts: a decrease halves ε.)
+        let a = Answer::Exploration(Change::Decrease);
         assert!((to_advice(&t, &a, 1, 0, AdviceSource::Llm).epsilon.unwrap() - 0.15).abs() < 1e-6);
 
         let t = of(Situation::LearningRateOptimization);
@@ -316,6 +347,13 @@ mod tests {
         assert_eq!(parse(&t, r#"{"adjust":["raise","boost"]}"#), Err(AnswerError::Adjustment("boost".into())));
         let t = of(Situation::AdaptiveSpeed);
         assert_eq!(parse(&t, r#"{"speed":1.5}"#), Err(AnswerError::Speed(1.5)));
+        assert_eq!(parse(&t, r#"{"speed":1.0}"#), Err(AnswerError::Speed(1.0)), "density 0.7 allows at most 0.6");
+        let t = of(Situation::AdaptiveExploration);
+        assert_eq!(
+            parse(&t, r#"{"exploration":"decrease"}"#),
+            Err(AnswerError::AgainstFacts("decrease")),
+            "flat, negative rewards"
+        );
     }
 
     #[test]

@@ -5,25 +5,17 @@
 //! | situation | rule |
 //! |---|---|
 //! | HighRiskAvoidance | turn toward the more open of front-left/front-right (ties: toward the goal); stop if both sides are close |
-//! | DeadlockResolution | turn twice toward the more open side, then forward |
+//! | DeadlockResolution | turn twice toward the more open side (the other side if that one is close), then forward — or a third turn when the front is close; stop if both sides are close |
 //! | NavigationOptimization | forward when the front is Far and the goal within ±45°; else turn toward the goal if that side is not close; else toward the more open side |
 //! | QTableEnhancement | each listed entry: raise if its action is safe in its state, lower if it drives toward a close reading |
 //! | AdaptiveExploration | increase when the recent mean rewards are flat (spread < 0.02) and negative, else decrease |
 //! | LearningRateOptimization | decrease when TD errors flip sign in more than half the updates, else increase |
 //! | AdaptiveSpeed | 0.5 above density 0.6, 1.0 below 0.3, else 0.7 |
 
+use crate::allowed_actions;
 use crate::answer::{Answer, Change, Q_STEP};
-use crate::{allowed_actions, bearing_deg};
-use hybridnav_firmware::advice::shield_allows;
-use hybridnav_firmware::discretise::State;
+use crate::facts::{Density, RewardTrend, facts};
 use hybridnav_protocol::{Action, QAdjust, Trigger, TriggerContext};
-
-/// The side with more room (ties: toward the goal, then left).
-fn open_side(t: &Trigger) -> Action {
-    let [_, l, r] = t.distances_mm;
-    let goal_right = bearing_deg(t).is_some_and(|b| b < 0.0);
-    if r > l || (r == l && goal_right) { Action::Right } else { Action::Left }
-}
 
 fn safe_turn(t: &Trigger, preferred: Action) -> Action {
     let allowed = allowed_actions(t);
@@ -31,53 +23,51 @@ fn safe_turn(t: &Trigger, preferred: Action) -> Action {
     [preferred, other].into_iter().find(|a| allowed.contains(a)).unwrap_or(Action::Stop)
 }
 
-/// The fallback answer to `t`.
+/// The fallback answer to `t`, decided on its [`crate::facts`].
 pub fn fallback(t: &Trigger) -> Answer {
+    let f = facts(t);
+    let allowed = allowed_actions(t);
     match &t.context {
-        TriggerContext::HighRiskAvoidance { .. } => Answer::Action(safe_turn(t, open_side(t))),
+        TriggerContext::HighRiskAvoidance { .. } => Answer::Action(safe_turn(t, f.more_open)),
         TriggerContext::DeadlockResolution { .. } => {
-            let turn = open_side(t);
-            Answer::Actions(vec![turn, turn, Action::Forward])
+            let turn = safe_turn(t, f.more_open);
+            let last = if allowed.contains(&Action::Forward) { Action::Forward } else { turn };
+            Answer::Actions(vec![turn, turn, last])
         }
         TriggerContext::NavigationOptimization { .. } => {
-            let allowed = allowed_actions(t);
-            let bearing = bearing_deg(t).unwrap_or(0.0);
-            let front_far = t.distances_mm[0] > hybridnav_firmware::config::BandThresholds::default().far_mm;
-            if front_far && bearing.abs() <= 45.0 && allowed.contains(&Action::Forward) {
-                return Answer::Action(Action::Forward);
-            }
-            let toward_goal = if bearing >= 0.0 { Action::Left } else { Action::Right };
-            if allowed.contains(&toward_goal) {
-                Answer::Action(toward_goal)
+            if f.clear_toward_goal && allowed.contains(&Action::Forward) {
+                Answer::Action(Action::Forward)
+            } else if allowed.contains(&f.goal_side) {
+                Answer::Action(f.goal_side)
             } else {
-                Answer::Action(safe_turn(t, open_side(t)))
+                Answer::Action(safe_turn(t, f.more_open))
             }
         }
         TriggerContext::QTableEnhancement { low_q } => Answer::Adjust(
             low_q
                 .iter()
-                .map(|e| {
-                    let safe = State::from_id(e.state).is_some_and(|s| shield_allows(e.action, s.bands()));
-                    QAdjust { state: e.state, action: e.action, delta: if safe { Q_STEP } else { -Q_STEP } }
+                .zip(&f.unsafe_entries)
+                .map(|(e, bad)| QAdjust {
+                    state: e.state,
+                    action: e.action,
+                    delta: if *bad { -Q_STEP } else { Q_STEP },
                 })
                 .collect(),
         ),
-        TriggerContext::AdaptiveExploration { recent_rewards, .. } => {
-            let (lo, hi) =
-                recent_rewards.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), r| (lo.min(*r), hi.max(*r)));
-            let flat = recent_rewards.len() >= 2 && hi - lo < 0.02;
-            let low = recent_rewards.last().is_some_and(|r| *r < 0.0);
-            Answer::Exploration(if flat && low { Change::Increase } else { Change::Decrease })
+        TriggerContext::AdaptiveExploration { .. } => {
+            Answer::Exploration(if f.rewards == Some(RewardTrend::FlatNegative) {
+                Change::Increase
+            } else {
+                Change::Decrease
+            })
         }
-        TriggerContext::LearningRateOptimization { td_sign_flips, .. } => {
-            Answer::LearningRate(if *td_sign_flips > 0.5 { Change::Decrease } else { Change::Increase })
+        TriggerContext::LearningRateOptimization { .. } => {
+            Answer::LearningRate(if f.td_oscillating == Some(true) { Change::Decrease } else { Change::Increase })
         }
-        TriggerContext::AdaptiveSpeed { obstacle_density, .. } => Answer::Speed(if *obstacle_density > 0.6 {
-            0.5
-        } else if *obstacle_density < 0.3 {
-            1.0
-        } else {
-            0.7
+        TriggerContext::AdaptiveSpeed { .. } => Answer::Speed(match f.density {
+            Some(Density::High) => 0.5,
+            Some(Density::Low) => 1.0,
+            Some(Density::Medium) | None => 0.7,
         }),
     }
 }
@@ -94,6 +84,40 @@ mod tests {
         assert_eq!(fallback(&trigger([60, 900, 300], Policy::QLearning, ctx())), Answer::Action(Action::Left));
         assert_eq!(fallback(&trigger([60, 300, 900], Policy::QLearning, ctx())), Answer::Action(Action::Right));
         assert_eq!(fallback(&trigger([60, 100, 150], Policy::QLearning, ctx())), Answer::Action(Action::Stop));
+    }
+
+    /// Every band combination of the three readings, each situation, both policies.
+    fn every_banded_trigger() -> Vec<Trigger> {
+        let mm = [60u16, 300, 900];
+        let mut out = Vec::new();
+        for p in [Policy::QLearning, Policy::Dqn] {
+            for t in all(p) {
+                for f in mm {
+                    for l in mm {
+                        for r in mm {
+                            let mut t = t.clone();
+                            t.distances_mm = [f, l, r];
+                            out.push(t);
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_fallback_never_proposes_an_action_the_shield_would_refuse() {
+        for t in every_banded_trigger() {
+            let allowed = crate::allowed_actions(&t);
+            let a = fallback(&t);
+            let actions = match &a {
+                Answer::Action(x) => vec![*x],
+                Answer::Actions(v) => v.clone(),
+                _ => continue,
+            };
+            assert!(actions.iter().all(|x| allowed.contains(x)), "{:?} at {:?}: {a:?}", t.situation(), t.distances_mm);
+        }
     }
 
     #[test]

@@ -6,12 +6,17 @@
 //! generates the value and the closing (one or two tokens for an action), and the
 //! grammar ([`Grammar::rest`]) constrains exactly that remainder.
 //!
-//! Grammars are built per request: single-action answers may only name actions
-//! the shield allows at the trigger (never toward a Close reading), Q-table
-//! adjustments may only name the listed entries' states, and a correction may
-//! not repeat the action that failed. Answers carry no whitespace.
+//! Grammars are built per request and carry the rules' limits ([`crate::facts`]):
+//! every action of an answer — a single action or each step of an escape
+//! sequence — is one the shield allows at the trigger (never toward a Close
+//! reading); a Q entry whose action drives toward a close reading may only be
+//! lowered; ε and α may not move against the stated facts (e.g. no `increase`
+//! of exploration on flat, positive rewards); the speed stays within the
+//! density's range; a correction may not repeat the first action that failed.
+//! Answers carry no whitespace.
 
 use crate::allowed_actions;
+use crate::facts::{changes_allowed, facts, speeds_allowed};
 use hybridnav_protocol::{Action, Trigger, TriggerContext};
 
 /// The constraint on one answer: `prefill` is given, `rest` is generated.
@@ -31,46 +36,61 @@ fn action_rule(actions: &[Action]) -> String {
     alternatives(actions.iter().map(|a| a.name().to_string()))
 }
 
+fn change_rule(t: &Trigger) -> String {
+    alternatives(changes_allowed(t).into_iter().map(|c| c.name().to_string()))
+}
+
 /// The grammar for answering `t`. `exclude` removes one action from the
 /// first (or only) action (the one a correction replaces); it never removes the
 /// last allowed action.
 pub fn grammar(t: &Trigger, exclude: Option<Action>) -> Grammar {
-    let mut allowed = allowed_actions(t);
+    let safe = allowed_actions(t);
+    let mut first = safe.clone();
     if let Some(x) = exclude
-        && allowed.len() > 1
+        && first.len() > 1
     {
-        allowed.retain(|a| *a != x);
+        first.retain(|a| *a != x);
     }
     let (prefill, rest) = match &t.context {
         TriggerContext::HighRiskAvoidance { .. } | TriggerContext::NavigationOptimization { .. } => {
-            ("{\"action\":\"", format!("root ::= ({}) \"\\\"}}\"\n", action_rule(&allowed)))
+            ("{\"action\":\"", format!("root ::= ({}) \"\\\"}}\"\n", action_rule(&first)))
         }
         TriggerContext::DeadlockResolution { .. } => (
             "{\"actions\":[\"",
             format!(
                 "root ::= first (sep next (sep next)?)? \"\\\"]}}\"\n\
                  sep ::= \"\\\",\\\"\"\nfirst ::= {}\nnext ::= {}\n",
-                action_rule(&allowed),
-                action_rule(&Action::ALL)
+                action_rule(&first),
+                action_rule(&safe)
             ),
         ),
-        TriggerContext::QTableEnhancement { low_q } => {
-            // One word per listed entry, in order.
-            let n = low_q.len().max(1);
-            let words: Vec<&str> = std::iter::repeat_n("w", n).collect();
+        TriggerContext::QTableEnhancement { .. } => {
+            // One word per listed entry, in order; an entry whose action drives
+            // toward a close reading may only be lowered.
+            let unsafe_entries = facts(t).unsafe_entries;
+            let words: Vec<&str> = if unsafe_entries.is_empty() {
+                vec!["w"]
+            } else {
+                unsafe_entries.iter().map(|u| if *u { "d" } else { "w" }).collect()
+            };
+            let lower_only = if words.contains(&"d") { "d ::= \"lower\"\n" } else { "" };
             (
                 "{\"adjust\":[\"",
-                format!("root ::= {} \"\\\"]}}\"\nw ::= \"raise\" | \"lower\"\n", words.join(" \"\\\",\\\"\" ")),
+                format!(
+                    "root ::= {} \"\\\"]}}\"\nw ::= \"raise\" | \"lower\"\n{lower_only}",
+                    words.join(" \"\\\",\\\"\" ")
+                ),
             )
         }
         TriggerContext::AdaptiveExploration { .. } => {
-            ("{\"exploration\":\"", "root ::= (\"increase\" | \"decrease\" | \"keep\") \"\\\"}\"\n".to_string())
+            ("{\"exploration\":\"", format!("root ::= ({}) \"\\\"}}\"\n", change_rule(t)))
         }
         TriggerContext::LearningRateOptimization { .. } => {
-            ("{\"learning_rate\":\"", "root ::= (\"increase\" | \"decrease\" | \"keep\") \"\\\"}\"\n".to_string())
+            ("{\"learning_rate\":\"", format!("root ::= ({}) \"\\\"}}\"\n", change_rule(t)))
         }
         TriggerContext::AdaptiveSpeed { .. } => {
-            ("{\"speed\":", "root ::= (\"0.\" [2-9] | \"1.0\") \"}\"\n".to_string())
+            let speeds = speeds_allowed(t).map(|k| format!("{}.{}", k / 10, k % 10));
+            ("{\"speed\":", format!("root ::= ({}) \"}}\"\n", alternatives(speeds)))
         }
     };
     Grammar { prefill: prefill.to_string(), rest }
@@ -107,6 +127,36 @@ mod tests {
         let g = grammar(&of(Situation::QTableEnhancement), None);
         assert_eq!(g.prefill, "{\"adjust\":[\"");
         assert_eq!(g.rest, "root ::= w \"\\\",\\\"\" w \"\\\"]}\"\nw ::= \"raise\" | \"lower\"\n");
+    }
+
+    #[test]
+    fn grammars_carry_the_rules_limits() {
+        use heapless::Vec as HVec;
+        use hybridnav_protocol::{QEntry, TriggerContext};
+        // Deadlock with the front close: no forward at any step.
+        let g = grammar(&of(Situation::DeadlockResolution), None);
+        assert!(g.rest.contains("next ::= \"left\" | \"right\" | \"stop\"\n"), "{}", g.rest);
+        // Flat, negative rewards: exploration may not decrease.
+        let g = grammar(&of(Situation::AdaptiveExploration), None);
+        assert_eq!(g.rest, "root ::= (\"increase\" | \"keep\") \"\\\"}\"\n");
+        // Oscillating TD errors: the learning rate may not increase.
+        let g = grammar(&of(Situation::LearningRateOptimization), None);
+        assert_eq!(g.rest, "root ::= (\"decrease\" | \"keep\") \"\\\"}\"\n");
+        // High density: at most 0.6.
+        let g = grammar(&of(Situation::AdaptiveSpeed), None);
+        assert_eq!(g.rest, "root ::= (\"0.2\" | \"0.3\" | \"0.4\" | \"0.5\" | \"0.6\") \"}\"\n");
+        // An entry that drives forward into a close front may only be lowered.
+        let mut t = of(Situation::QTableEnhancement);
+        // state 0 = front close, left close, right close, goal ahead.
+        t.context = TriggerContext::QTableEnhancement {
+            low_q: HVec::from_slice(&[
+                QEntry { state: 0, action: Action::Forward, q: -1.0 },
+                QEntry { state: 0, action: Action::Stop, q: -1.0 },
+            ])
+            .unwrap(),
+        };
+        let g = grammar(&t, None);
+        assert_eq!(g.rest, "root ::= d \"\\\",\\\"\" w \"\\\"]}\"\nw ::= \"raise\" | \"lower\"\nd ::= \"lower\"\n");
     }
 
     #[test]

@@ -9,17 +9,24 @@
 //!   request so that it cannot name an action the shield would refuse;
 //! * [`answer`]: parsing and validating an answer into an [`Answer`], and
 //!   turning it into a protocol [`hybridnav_protocol::Advice`];
-//! * [`fallback`]: the rule-based advisor that answers when the model cannot.
+//! * [`facts`]: the predicates the rules decide on, stated in the prompt and
+//!   enforced by the grammar;
+//! * [`fallback`]: the rule-based advisor that answers when the model cannot;
+//! * [`candidates`]: every answer a trigger admits, for scoring them (the
+//!   simulator's oracle, the model's logit choice).
 //!
 //! Both `prompt-builder` and `llm-worker` use it, so prompt, grammar and parser
 //! cannot drift apart.
 
 pub mod answer;
+pub mod candidates;
+pub mod facts;
 pub mod fallback;
 pub mod grammar;
 pub mod prompt;
 
 pub use answer::{Answer, AnswerError, Change, parse, to_advice};
+pub use candidates::candidates;
 pub use fallback::fallback;
 pub use grammar::{Grammar, grammar, is_complete};
 pub use prompt::{Example, Prompt, SYSTEM_PROMPT, correction_prompt, prefixes, prompt};
@@ -28,6 +35,16 @@ use hybridnav_firmware::advice::shield_allows;
 use hybridnav_firmware::config::BandThresholds;
 use hybridnav_firmware::discretise::{Band, Sector, State};
 use hybridnav_protocol::{Action, Trigger};
+
+/// Whether an advice for `situation` whose horizon label is `good` gets a
+/// correction prompt. Only a condemned advice does, and only where advice is
+/// still meaningful after its horizon (a few seconds): the Q-table and
+/// parameter situations. An action answered seconds ago concerns a situation
+/// that is gone; its label teaches retrieval instead.
+pub fn wants_correction(situation: hybridnav_protocol::Situation, good: bool) -> bool {
+    use hybridnav_protocol::Situation::*;
+    !good && matches!(situation, QTableEnhancement | AdaptiveExploration | LearningRateOptimization | AdaptiveSpeed)
+}
 
 /// The bands of a trigger's readings with the firmware's default thresholds.
 pub fn bands(t: &Trigger) -> [Band; 3] {

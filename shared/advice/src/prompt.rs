@@ -19,7 +19,15 @@
 //! | HighRiskAvoidance | readings (critical ones marked), goal | the same, plus the last decision |
 //! | AdaptiveSpeed | speed, obstacle density | speed, obstacle density |
 //! | LearningRateOptimization | α, TD-error magnitude and sign flips | — |
+//!
+//! After the variables, every tail states the facts the rule-based advisor
+//! decides on ([`crate::facts`]): the more open side and by how much, the
+//! actions the shield allows now, whether the front is clear toward the goal,
+//! the reward trend, the TD pattern, the density level, the Q entries that
+//! drive toward a close reading — so the model reads what the rules compute
+//! instead of having to infer it from bands and numbers.
 
+use crate::facts::fact_lines;
 use crate::{goal_words, readings_words, state_words};
 use hybridnav_firmware::discretise::State;
 use hybridnav_protocol::{Outcome, Policy, Situation, Trigger, TriggerContext};
@@ -117,7 +125,7 @@ pub fn instruction(s: Situation, p: Policy) -> &'static str {
     }
 }
 
-const CORRECTION: &str = "Your previous advice did not raise the reward. Suggest a different one.\n";
+const CORRECTION: &str = "Your previous advice did not work. Suggest a different one.\n";
 
 /// Every fixed prefix a request can have — each (situation, policy) the policy
 /// uses, first answer and correction — so a worker can warm its KV cache.
@@ -236,6 +244,7 @@ pub fn prompt(t: &Trigger, ex: &[Example]) -> Prompt {
     examples(&mut tail, ex);
     tail.push_str("Now:\n");
     tail.push_str(&variables(t));
+    tail.push_str(&fact_lines(t));
     Prompt { prefix, tail }
 }
 
@@ -245,13 +254,10 @@ pub fn correction_prompt(t: &Trigger, previous_answer: &str, o: &Outcome, ex: &[
     let mut tail = String::new();
     examples(&mut tail, ex);
     let refused = if o.refused { " (the safety shield refused it)" } else { "" };
-    let _ = writeln!(
-        tail,
-        "Previous advice: {previous_answer}{refused}; mean reward before {:.3}, after {:.3}.",
-        o.reward_before, o.reward_after
-    );
+    let _ = writeln!(tail, "Previous advice: {previous_answer}{refused}; reward after it {:.3}.", o.reward_after);
     tail.push_str("Now:\n");
     tail.push_str(&variables(t));
+    tail.push_str(&fact_lines(t));
     Prompt { prefix, tail }
 }
 
@@ -323,7 +329,9 @@ mod tests {
             t_us: 0,
         };
         let c = correction_prompt(&t, r#"{"action":"forward"}"#, &o, &[]);
-        assert!(c.prefix.ends_with("Suggest a different one.\n"));
-        assert!(c.tail.contains("Previous advice: {\"action\":\"forward\"} (the safety shield refused it); mean reward before 0.100, after -0.200."));
+        assert!(c.prefix.ends_with("did not work. Suggest a different one.\n"));
+        assert!(c.tail.contains(
+            "Previous advice: {\"action\":\"forward\"} (the safety shield refused it); reward after it -0.200."
+        ));
     }
 }

@@ -16,6 +16,7 @@
 //! | `telemetry` | [`BusTelemetry`] | serial-ingress | feedback-evaluator, loadgen | 1024 | 0 |
 //! | `trigger` | [`BusTrigger`] | serial-ingress | prompt-builder, feedback-evaluator, loadgen | 256 | 0 |
 //! | `outcome` | [`BusOutcome`] | serial-ingress | feedback-evaluator, loadgen | 256 | 0 |
+//! | `horizon` | [`BusHorizon`] | serial-ingress | feedback-evaluator, loadgen | 256 | 0 |
 //! | `mcu` | [`BusMcuStatus`] | serial-ingress | prompt-builder, status | 64 | 1 |
 //! | `prompt` | [`PromptHeader`] + prompt ‖ prefill ‖ grammar, ≤ [`MAX_PROMPT_BYTES`] | prompt-builder | llm-worker | 256 | 0 |
 //! | `advice` | [`BusAdvice`] | llm-worker | serial-ingress, feedback-evaluator, loadgen | 256 | 0 |
@@ -135,6 +136,8 @@ pub mod topic {
         Trigger => BusTrigger, "trigger", 256, 0;
         /// MCU outcomes.
         Outcome => BusOutcome, "outcome", 256, 0;
+        /// MCU horizons (what followed each trigger).
+        Horizon => BusHorizon, "horizon", 256, 0;
         /// MCU Hello / Heartbeat.
         Mcu => BusMcuStatus, "mcu", 64, 1;
         /// Advice for the MCU.

@@ -41,6 +41,7 @@ fn source(v: u8) -> Result<AdviceSource, PayloadError> {
         0 => Ok(AdviceSource::Llm),
         1 => Ok(AdviceSource::Fallback),
         2 => Ok(AdviceSource::Correction),
+        3 => Ok(AdviceSource::Rules),
         _ => Err(PayloadError::BadEnum { field: "source", value: v }),
     }
 }
@@ -350,6 +351,11 @@ pub enum FallbackReason {
     Invalid = 4,
     /// llama.cpp returned an error.
     ModelError = 5,
+    /// The model's margin was below the situation's calibrated `llm.min_margin`.
+    Margin = 6,
+    /// The provisional answer of anytime advice (source `rules`), given before
+    /// the model runs.
+    Anytime = 7,
 }
 
 impl FallbackReason {
@@ -362,6 +368,8 @@ impl FallbackReason {
             FallbackReason::NoModel => "no_model",
             FallbackReason::Invalid => "invalid",
             FallbackReason::ModelError => "model_error",
+            FallbackReason::Margin => "margin",
+            FallbackReason::Anytime => "anytime",
         }
     }
 
@@ -373,6 +381,8 @@ impl FallbackReason {
             2 => FallbackReason::Deadline,
             3 => FallbackReason::NoModel,
             4 => FallbackReason::Invalid,
+            6 => FallbackReason::Margin,
+            7 => FallbackReason::Anytime,
             _ => FallbackReason::ModelError,
         }
     }
@@ -389,7 +399,7 @@ const HAS_SPEED: u8 = 4;
 /// the answer text and how it was produced.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("hybridnav::Advice/v1")]
+#[type_name("hybridnav::Advice/v2")]
 pub struct BusAdvice {
     /// Advice id.
     pub advice_id: u32,
@@ -407,6 +417,9 @@ pub struct BusAdvice {
     pub model_us: u32,
     /// Time the request waited in the worker's queue, µs.
     pub queue_us: u32,
+    /// The model's log-probability margin of its choice over the next
+    /// candidate (candidate scoring); NaN when not scored.
+    pub margin: f32,
     /// TTL, ms.
     pub ttl_ms: u16,
     /// Used length of `answer`.
@@ -444,6 +457,7 @@ impl Default for BusAdvice {
             speed: 0.0,
             model_us: 0,
             queue_us: 0,
+            margin: f32::NAN,
             ttl_ms: 0,
             answer_len: 0,
             round: 0,
@@ -592,6 +606,76 @@ impl From<&BusOutcome> for proto::Outcome {
             steps_active: b.steps_active,
             t_us: b.t_us,
         }
+    }
+}
+
+/// [`proto::Horizon`] on the bus.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("hybridnav::Horizon/v1")]
+pub struct BusHorizon {
+    /// Trigger id.
+    pub trigger_id: u32,
+    /// Last advice applied for it (0: none).
+    pub advice_id: u32,
+    /// Sum of step rewards over the horizon.
+    pub reward: f32,
+    /// Measured length, ms.
+    pub elapsed_ms: u16,
+    /// Smallest reading, mm.
+    pub min_distance_mm: u16,
+    /// Smallest reading at the end, mm.
+    pub final_distance_mm: u16,
+    /// Steps with a near miss.
+    pub near_miss_steps: u16,
+    /// Progress toward the goal, mm.
+    pub progress_mm: i16,
+    /// [`proto::Situation`] index.
+    pub situation: u8,
+    /// [`proto::HorizonEnd`] index.
+    pub end: u8,
+}
+
+impl From<&proto::Horizon> for BusHorizon {
+    fn from(h: &proto::Horizon) -> Self {
+        Self {
+            trigger_id: h.trigger_id,
+            advice_id: h.advice_id,
+            reward: h.reward,
+            elapsed_ms: h.elapsed_ms,
+            min_distance_mm: h.min_distance_mm,
+            final_distance_mm: h.final_distance_mm,
+            near_miss_steps: h.near_miss_steps,
+            progress_mm: h.progress_mm,
+            situation: h.situation as u8,
+            end: h.end as u8,
+        }
+    }
+}
+
+impl TryFrom<&BusHorizon> for proto::Horizon {
+    type Error = PayloadError;
+    fn try_from(b: &BusHorizon) -> Result<Self, PayloadError> {
+        let end = match b.end {
+            0 => proto::HorizonEnd::Elapsed,
+            1 => proto::HorizonEnd::Goal,
+            2 => proto::HorizonEnd::Collision,
+            3 => proto::HorizonEnd::Timeout,
+            v => return Err(PayloadError::BadEnum { field: "end", value: v }),
+        };
+        Ok(Self {
+            trigger_id: b.trigger_id,
+            advice_id: b.advice_id,
+            situation: Situation::from_index(usize::from(b.situation))
+                .ok_or(PayloadError::BadEnum { field: "situation", value: b.situation })?,
+            elapsed_ms: b.elapsed_ms,
+            end,
+            min_distance_mm: b.min_distance_mm,
+            final_distance_mm: b.final_distance_mm,
+            near_miss_steps: b.near_miss_steps,
+            progress_mm: b.progress_mm,
+            reward: b.reward,
+        })
     }
 }
 

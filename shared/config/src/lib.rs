@@ -145,6 +145,52 @@ pub struct LlmConfig {
     pub deadline_margin_ms: u64,
     /// Run without a model: every request is answered by the fallback. Default false.
     pub fallback_only: bool,
+    /// Situations (snake_case names) answered **anytime**: the rule-based
+    /// advisor answers at once (a provisional advice, source `rules`), then the
+    /// model's answer follows as the final one and replaces it while it is
+    /// still being driven, if it differs. Default: the three action situations,
+    /// `high_risk_avoidance`, `deadlock_resolution`, `navigation_optimization`
+    /// (the model's ~0.1–0.5 s comes too late for them otherwise). Empty: off.
+    pub anytime: Vec<String>,
+    /// With `fallback_only`: hold every answer back this long after the request
+    /// arrived, ms — the rules at the model's latency, an ablation that separates
+    /// timing from content. Default 0.
+    pub rules_delay_ms: u64,
+    /// How the model answers: `score` ranks the candidate answers by the
+    /// model's own probabilities at the end of the prompt (one evaluation, no
+    /// generation) where the candidates' first tokens tell them apart, and
+    /// generates under the grammar elsewhere; `generate` always generates.
+    /// Default `score`.
+    pub choice: Choice,
+    /// Per situation (snake_case name): the model's answer is used only when
+    /// its log-probability margin over the next candidate is at least this;
+    /// otherwise the rules' answer is (source `fallback`, reason `margin`).
+    /// Calibrated on training maps (docs/experiment.md). Default: empty (the
+    /// model's answer is always used).
+    pub min_margin: std::collections::BTreeMap<String, f32>,
+}
+
+/// How the model answers (`llm.choice`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Choice {
+    /// Rank the candidates by the model's log-probabilities.
+    #[default]
+    Score,
+    /// Generate under the grammar.
+    Generate,
+}
+
+impl LlmConfig {
+    /// Whether `situation` is answered anytime.
+    pub fn is_anytime(&self, situation: hybridnav_protocol::Situation) -> bool {
+        self.anytime.iter().any(|s| s == situation.name())
+    }
+
+    /// The margin threshold of `situation`, if one is set.
+    pub fn margin_for(&self, situation: hybridnav_protocol::Situation) -> Option<f32> {
+        self.min_margin.get(situation.name()).copied()
+    }
 }
 
 impl Default for LlmConfig {
@@ -156,6 +202,12 @@ impl Default for LlmConfig {
             max_tokens: 48,
             deadline_margin_ms: 30,
             fallback_only: false,
+            anytime: ["high_risk_avoidance", "deadlock_resolution", "navigation_optimization"]
+                .map(String::from)
+                .to_vec(),
+            rules_delay_ms: 0,
+            choice: Choice::Score,
+            min_margin: std::collections::BTreeMap::new(),
         }
     }
 }
@@ -304,6 +356,15 @@ impl Config {
         range("llm.context", self.llm.context, 256, 131_072)?;
         range("llm.max_tokens", self.llm.max_tokens, 4, 512)?;
         range("llm.deadline_margin_ms", self.llm.deadline_margin_ms, 0, 10_000)?;
+        let known = |n: &str| hybridnav_protocol::Situation::ALL.iter().any(|s| s.name() == n);
+        for n in &self.llm.anytime {
+            check(known(n), "llm.anytime", || format!("unknown situation {n:?}"))?;
+        }
+        for (n, m) in &self.llm.min_margin {
+            check(known(n), "llm.min_margin", || format!("unknown situation {n:?}"))?;
+            check(m.is_finite() && *m >= 0.0, "llm.min_margin", || format!("{n}: must be a number >= 0, got {m}"))?;
+        }
+        range("llm.rules_delay_ms", self.llm.rules_delay_ms, 0, 10_000)?;
         range("feedback.max_correction_rounds", self.feedback.max_correction_rounds, 0, 8)?;
         range("feedback.report_every_s", self.feedback.report_every_s, 1, 3_600)?;
         range("feedback.outcome_timeout_ms", self.feedback.outcome_timeout_ms, 100, 600_000)?;

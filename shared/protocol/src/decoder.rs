@@ -66,6 +66,7 @@ pub enum RawFrame<'a> {
 /// Holds at most `N` bytes; a run longer than that is dropped up to the next
 /// delimiter and reported as [`RawFrame::Overlong`], which is how the decoder
 /// resynchronises after garbage that contains no delimiter. No allocation.
+#[derive(Clone)]
 pub struct Framer<const N: usize = MAX_FRAME_LEN> {
     buf: [u8; N],
     len: usize,
@@ -140,6 +141,7 @@ impl<const N: usize> Framer<N> {
 /// assert_eq!(got, Some(msg));
 /// assert_eq!(dec.stats().errors(), 1);
 /// ```
+#[derive(Clone)]
 pub struct Decoder<const N: usize = MAX_FRAME_LEN> {
     framer: Framer<N>,
     stats: DecoderStats,

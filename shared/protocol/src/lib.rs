@@ -21,7 +21,11 @@
 //!   at 0x00, unstuffs, and checks CRC and version. Two delimiters in a row form an
 //!   empty frame, which is legal and ignored (a sender may emit one to flush).
 //! * `version` is [`PROTOCOL_VERSION`] (currently 1). A frame whose CRC matches but
-//!   whose version differs is counted and skipped.
+//!   whose version differs is counted and skipped. Within version 1 the
+//!   protocol only grows by *appended* message variants and enum values
+//!   (`Horizon`, `AdviceSource::Rules`), so every frame an older build wrote —
+//!   the committed captures among them — still decodes; a new variant reaching
+//!   an older receiver is counted as a postcard error and skipped.
 //! * Sizes: `raw` is at most [`MAX_RAW_LEN`] = 250 bytes, so an encoded frame is at
 //!   most [`MAX_FRAME_LEN`] = 252 bytes plus the delimiter. A receiver that sees
 //!   more bytes than that before a delimiter drops them up to the next delimiter.
@@ -54,9 +58,11 @@
 //! | 3 | [`Trigger`] | MCU→Pi | id u32, t_us u64, policy enum, state u8, distances_mm [u16;3], goal_bearing_cdeg i16, last_action enum, q [f32;4], episode u32, context enum |
 //! | 4 | [`Advice`] | Pi→MCU | advice_id u32, trigger_id u32, round u8, source enum, actions Vec<action,4>, ttl_ms u16, q_adjust Vec<{state u8, action enum, delta f32},4>, epsilon Option<f32>, alpha Option<f32>, speed Option<f32> |
 //! | 5 | [`Outcome`] | MCU→Pi | advice_id u32, trigger_id u32, reward_before f32, reward_after f32, refused bool, steps_active u16, t_us u64 |
+//! | 6 | [`Horizon`] | MCU→Pi | trigger_id u32, advice_id u32, situation enum, elapsed_ms u16, end enum, min_distance_mm u16, final_distance_mm u16, near_miss_steps u16, progress_mm i16, reward f32 |
 //!
 //! Enums: `Action` 0 forward, 1 left, 2 right, 3 stop. `Policy` 0 Q-learning,
-//! 1 DQN. `AdviceSource` 0 llm, 1 fallback, 2 correction. `TriggerContext` (its
+//! 1 DQN. `AdviceSource` 0 llm, 1 fallback, 2 correction, 3 rules (anytime).
+//! `HorizonEnd` 0 elapsed, 1 goal, 2 collision, 3 timeout. `TriggerContext` (its
 //! index is the [`Situation`]):
 //!
 //! | idx | situation | fields |

@@ -330,6 +330,11 @@ pub enum AdviceSource {
     Fallback = 1,
     /// The language model, answering a correction prompt.
     Correction = 2,
+    /// The rule-based advisor answering at once while the model works (anytime
+    /// advice): a final advice for the same trigger and round follows — the
+    /// model's, or the rules' own again when the model cannot — and replaces or
+    /// confirms this one (see the firmware's advice docs).
+    Rules = 3,
 }
 
 impl AdviceSource {
@@ -339,6 +344,7 @@ impl AdviceSource {
             AdviceSource::Llm => "llm",
             AdviceSource::Fallback => "fallback",
             AdviceSource::Correction => "correction",
+            AdviceSource::Rules => "rules",
         }
     }
 }
@@ -397,6 +403,49 @@ pub struct Outcome {
     pub steps_active: u16,
     /// MCU time, µs since boot, when the outcome was measured.
     pub t_us: u64,
+}
+
+/// How a [`Horizon`] ended.
+#[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Default)]
+#[repr(u8)]
+pub enum HorizonEnd {
+    /// The horizon ran its full length; the episode goes on.
+    #[default]
+    Elapsed = 0,
+    /// The goal was reached within it.
+    Goal = 1,
+    /// The robot collided within it.
+    Collision = 2,
+    /// The episode timed out within it.
+    Timeout = 3,
+}
+
+/// What happened in the seconds after a trigger: the measured consequence of
+/// the advice it got (or of the local policy, if none arrived), from which the
+/// Pi labels the advice. One per trigger; see the firmware's `horizon` module
+/// for the measurement and the labels.
+#[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+pub struct Horizon {
+    /// The trigger it follows.
+    pub trigger_id: u32,
+    /// The last advice applied for that trigger (0: none arrived in time).
+    pub advice_id: u32,
+    /// The trigger's situation.
+    pub situation: Situation,
+    /// How long it was measured, ms (shorter than configured when the episode ended).
+    pub elapsed_ms: u16,
+    /// How it ended.
+    pub end: HorizonEnd,
+    /// Smallest reading over the horizon, mm.
+    pub min_distance_mm: u16,
+    /// Smallest reading at its end, mm.
+    pub final_distance_mm: u16,
+    /// 100 Hz steps with a reading at or below the near-miss distance.
+    pub near_miss_steps: u16,
+    /// Decrease of the distance to the goal over the horizon, mm (negative: moved away).
+    pub progress_mm: i16,
+    /// Sum of the step rewards over the horizon, terminal reward included.
+    pub reward: f32,
 }
 
 /// Firmware version, semantic.
@@ -470,6 +519,9 @@ pub enum Message {
     Advice(Advice),
     /// MCU → Pi, when an applied advice expired or was refused.
     Outcome(Outcome),
+    /// MCU → Pi, a few seconds after each trigger (appended in protocol
+    /// version 1: receivers of older builds count it as a postcard error).
+    Horizon(Horizon),
 }
 
 impl Message {
@@ -482,6 +534,7 @@ impl Message {
             Message::Trigger(_) => "trigger",
             Message::Advice(_) => "advice",
             Message::Outcome(_) => "outcome",
+            Message::Horizon(_) => "horizon",
         }
     }
 }

@@ -15,7 +15,21 @@ fn policy() -> impl Strategy<Value = Policy> {
 }
 
 fn source() -> impl Strategy<Value = AdviceSource> {
-    prop_oneof![Just(AdviceSource::Llm), Just(AdviceSource::Fallback), Just(AdviceSource::Correction)]
+    prop_oneof![
+        Just(AdviceSource::Llm),
+        Just(AdviceSource::Fallback),
+        Just(AdviceSource::Correction),
+        Just(AdviceSource::Rules)
+    ]
+}
+
+fn horizon_end() -> impl Strategy<Value = HorizonEnd> {
+    prop_oneof![
+        Just(HorizonEnd::Elapsed),
+        Just(HorizonEnd::Goal),
+        Just(HorizonEnd::Collision),
+        Just(HorizonEnd::Timeout)
+    ]
 }
 
 /// Any f32 except NaN (NaN != NaN would make round-trip equality meaningless).
@@ -159,6 +173,29 @@ fn message() -> impl Strategy<Value = Message> {
                 })
             }
         ),
+        (
+            (any::<u32>(), any::<u32>(), 0usize..7, any::<u16>(), horizon_end()),
+            (any::<u16>(), any::<u16>(), any::<u16>(), any::<i16>(), f())
+        )
+            .prop_map(
+                |(
+                    (trigger_id, advice_id, situation, elapsed_ms, end),
+                    (min_distance_mm, final_distance_mm, near_miss_steps, progress_mm, reward),
+                )| {
+                    Message::Horizon(Horizon {
+                        trigger_id,
+                        advice_id,
+                        situation: Situation::from_index(situation).unwrap(),
+                        elapsed_ms,
+                        end,
+                        min_distance_mm,
+                        final_distance_mm,
+                        near_miss_steps,
+                        progress_mm,
+                        reward,
+                    })
+                }
+            ),
     ]
 }
 

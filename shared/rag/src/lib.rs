@@ -20,14 +20,25 @@
 //!   cap (`max_db_bytes`) or on a full disk fails with SQLite's "full"; callers
 //!   count and log, and retrieval keeps working.
 //!
-//! ## Schema (version 1, `PRAGMA user_version`)
+//! ## Schema (version 2, `PRAGMA user_version`)
 //!
 //! ```sql
 //! situations(id PK, created_ms, boot_id, trigger_id, situation, policy, state, features BLOB, summary TEXT)
 //! advice(id PK, situation_id → situations, advice_id, trigger_id, round, source, answer TEXT, created_ms)
 //! outcomes(advice_row PK → advice, reward_before, reward_after, refused, effective, created_ms)
+//! horizons(advice_row PK → advice, good, score, end_kind, progress_mm, min_distance_mm, created_ms)
 //! deadlocks(id PK, situation_id → situations, states BLOB, actions BLOB, resolved, created_ms)
 //! ```
+//!
+//! `horizons` (version 2) holds the label of each advice: what followed its
+//! trigger over the firmware's horizon (`hybridnav_firmware::horizon`). A
+//! version-1 file is migrated on open (the table is added; nothing else changes).
+//!
+//! **Which examples are shown.** An advice's verdict is its horizon label when
+//! there is one, else the older reward comparison of its outcome. Retrieval
+//! returns, among the nearest situations, those whose answer is verified good
+//! first, then unmeasured ones, then failures — a small model copies what it
+//! sees, so what worked comes first.
 //!
 //! `features` is [`FEATURE_DIM`] little-endian f32; `situation`, `policy`,
 //! `source` are the protocol's enum indices.
@@ -36,7 +47,7 @@ pub mod features;
 
 pub use features::{FEATURE_DIM, Features, distance2, features, summary};
 
-use hybridnav_protocol::{Advice, Outcome, Policy, Situation, Trigger, TriggerContext};
+use hybridnav_protocol::{Advice, Horizon, Outcome, Policy, Situation, Trigger, TriggerContext};
 use rusqlite::{Connection, OptionalExtension, params};
 use std::collections::HashMap;
 use std::path::Path;
@@ -120,7 +131,8 @@ pub struct Retrieved {
     pub answer: String,
     /// `llm`, `fallback` or `correction`.
     pub source: String,
-    /// Whether that answer raised the reward; `None` when no outcome was measured.
+    /// Whether that answer worked (its horizon label, else its outcome's
+    /// reward comparison); `None` when nothing was measured.
     pub effective: Option<bool>,
 }
 
@@ -133,6 +145,8 @@ pub struct Counts {
     pub advice: u64,
     /// Outcomes.
     pub outcomes: u64,
+    /// Horizon labels.
+    pub horizons: u64,
     /// Deadlock episodes.
     pub deadlocks: u64,
 }
@@ -145,7 +159,20 @@ pub struct Store {
     rows: u64,
 }
 
-const SCHEMA_VERSION: i64 = 1;
+const SCHEMA_VERSION: i64 = 2;
+
+/// Version 1 → 2: the horizon labels.
+const MIGRATE_2: &str = "
+CREATE TABLE IF NOT EXISTS horizons (
+    advice_row INTEGER PRIMARY KEY REFERENCES advice(id) ON DELETE CASCADE,
+    good INTEGER NOT NULL,
+    score REAL NOT NULL,
+    end_kind INTEGER NOT NULL,
+    progress_mm INTEGER NOT NULL,
+    min_distance_mm INTEGER NOT NULL,
+    created_ms INTEGER NOT NULL
+);
+";
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS situations (
@@ -227,6 +254,11 @@ impl Store {
         match version {
             0 => {
                 conn.execute_batch(SCHEMA)?;
+                conn.execute_batch(MIGRATE_2)?;
+                conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+            }
+            1 => {
+                conn.execute_batch(MIGRATE_2)?;
                 conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
             }
             SCHEMA_VERSION => {}
@@ -269,6 +301,7 @@ impl Store {
             situations: self.count("situations")?,
             advice: self.count("advice")?,
             outcomes: self.count("outcomes")?,
+            horizons: self.count("horizons")?,
             deadlocks: self.count("deadlocks")?,
         })
     }
@@ -406,8 +439,43 @@ impl Store {
         Ok(Some(effective))
     }
 
+    /// Records the horizon label of an advice (by advice id, its latest row);
+    /// returns `false` when the advice is unknown. A label also resolves (or
+    /// not) the deadlock episode of its situation.
+    pub fn insert_horizon(&mut self, h: &Horizon, good: bool, now_ms: i64) -> Result<bool, RagError> {
+        let row: Option<(i64, Option<i64>)> = self
+            .conn
+            .query_row(
+                "SELECT id, situation_id FROM advice WHERE advice_id = ?1 ORDER BY id DESC LIMIT 1",
+                params![h.advice_id],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?;
+        let Some((advice_row, situation_id)) = row else { return Ok(false) };
+        let tx = self.conn.transaction()?;
+        tx.execute(
+            "INSERT OR REPLACE INTO horizons (advice_row, good, score, end_kind, progress_mm, min_distance_mm, created_ms)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                advice_row,
+                good,
+                f64::from(hybridnav_firmware::horizon::score(h)),
+                h.end as u8,
+                h.progress_mm,
+                h.min_distance_mm,
+                now_ms
+            ],
+        )?;
+        if let Some(sid) = situation_id {
+            tx.execute("UPDATE deadlocks SET resolved = ?1 WHERE situation_id = ?2", params![good, sid])?;
+        }
+        tx.commit()?;
+        Ok(true)
+    }
+
     /// The `k` past situations nearest to `t` (same situation and policy) that
-    /// got an answer, those with a measured outcome first.
+    /// got an answer: verified good ones first, then unmeasured, then failures
+    /// (see the crate docs).
     pub fn retrieve(&self, t: &Trigger, k: usize) -> Result<Vec<Retrieved>, RagError> {
         if k == 0 {
             return Ok(Vec::new());
@@ -426,14 +494,16 @@ impl Store {
             best.insert(at, (d, *id));
             best.truncate(want);
         }
+        // Per situation, the advice that was measured (a horizon first, then an
+        // outcome), the latest otherwise.
         let mut stmt = self.conn.prepare_cached(
-            "SELECT s.summary, a.answer, a.source, o.effective
+            "SELECT s.summary, a.answer, a.source, coalesce(h.good, o.effective)
              FROM advice a JOIN situations s ON s.id = a.situation_id
+             LEFT JOIN horizons h ON h.advice_row = a.id
              LEFT JOIN outcomes o ON o.advice_row = a.id
-             WHERE a.situation_id = ?1 ORDER BY (o.effective IS NULL), a.id DESC LIMIT 1",
+             WHERE a.situation_id = ?1 ORDER BY (h.good IS NULL), (o.effective IS NULL), a.id DESC LIMIT 1",
         )?;
-        let mut known = Vec::new();
-        let mut unknown = Vec::new();
+        let (mut good, mut unknown, mut bad) = (Vec::new(), Vec::new(), Vec::new());
         for (d, id) in best {
             let row: Option<(String, String, u8, Option<bool>)> =
                 stmt.query_row(params![id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))).optional()?;
@@ -441,19 +511,25 @@ impl Store {
                 let source = match source {
                     0 => "llm",
                     2 => "correction",
+                    3 => "rules",
                     _ => "fallback",
                 }
                 .to_string();
                 let r = Retrieved { situation_id: id, distance: d, summary, answer, source, effective };
-                if effective.is_some() { known.push(r) } else { unknown.push(r) }
+                match effective {
+                    Some(true) => good.push(r),
+                    None => unknown.push(r),
+                    Some(false) => bad.push(r),
+                }
             }
-            if known.len() >= k {
+            if good.len() >= k {
                 break;
             }
         }
-        known.extend(unknown);
-        known.truncate(k);
-        Ok(known)
+        good.extend(unknown);
+        good.extend(bad);
+        good.truncate(k);
+        Ok(good)
     }
 
     /// Deadlock episodes recorded and how many an advice resolved.

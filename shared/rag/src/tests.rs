@@ -57,7 +57,7 @@ fn a_situation_its_advice_and_outcome_are_retrieved() {
     s.insert_advice(&advice(11, 1), r#"{"action":"left"}"#, 2).unwrap();
     assert_eq!(s.insert_outcome(&outcome(11, 1, -0.2, 0.1), 3).unwrap(), Some(true));
     assert_eq!(s.insert_outcome(&outcome(99, 1, 0.0, 1.0), 3).unwrap(), None, "unknown advice");
-    assert_eq!(s.counts().unwrap(), Counts { situations: 1, advice: 1, outcomes: 1, deadlocks: 0 });
+    assert_eq!(s.counts().unwrap(), Counts { situations: 1, advice: 1, outcomes: 1, horizons: 0, deadlocks: 0 });
     let got = s.retrieve(&high_risk(2, [60, 1900, 350]), 3).unwrap();
     assert_eq!(got.len(), 1);
     assert_eq!(got[0].answer, r#"{"action":"left"}"#);
@@ -71,7 +71,7 @@ fn a_situation_its_advice_and_outcome_are_retrieved() {
 }
 
 #[test]
-fn nearest_first_and_measured_outcomes_before_unmeasured() {
+fn verified_good_first_then_unmeasured_then_failures() {
     let dir = tempfile::tempdir().unwrap();
     let mut s = open(&dir, 1000);
     // 1: far from the query, measured. 2: identical to the query, unmeasured.
@@ -86,8 +86,57 @@ fn nearest_first_and_measured_outcomes_before_unmeasured() {
     s.insert_outcome(&outcome(13, 3, 0.0, -1.0), 0).unwrap();
     let got = s.retrieve(&high_risk(9, [50, 100, 100]), 3).unwrap();
     let answers: Vec<_> = got.iter().map(|r| (r.answer.as_str(), r.effective)).collect();
-    assert_eq!(answers, vec![("answer 3", Some(false)), ("answer 1", Some(true)), ("answer 2", None)]);
-    assert_eq!(s.retrieve(&high_risk(9, [50, 100, 100]), 1).unwrap()[0].answer, "answer 3");
+    assert_eq!(answers, vec![("answer 1", Some(true)), ("answer 2", None), ("answer 3", Some(false))]);
+    assert_eq!(s.retrieve(&high_risk(9, [50, 100, 100]), 1).unwrap()[0].answer, "answer 1");
+}
+
+fn horizon(advice_id: u32, trigger_id: u32, end: hybridnav_protocol::HorizonEnd) -> Horizon {
+    Horizon {
+        trigger_id,
+        advice_id,
+        situation: Situation::HighRiskAvoidance,
+        elapsed_ms: 3000,
+        end,
+        min_distance_mm: 50,
+        final_distance_mm: 400,
+        near_miss_steps: 10,
+        progress_mm: -40,
+        reward: -0.8,
+    }
+}
+
+#[test]
+fn a_horizon_label_outranks_the_reward_comparison() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open(&dir, 1000);
+    s.insert_situation(&high_risk(1, [50, 2000, 300]), 0, 0).unwrap();
+    s.insert_advice(&advice(11, 1), "evasive turn", 0).unwrap();
+    // The reward fell (the turn lost progress): the old comparison calls it a failure…
+    assert_eq!(s.insert_outcome(&outcome(11, 1, 0.2, -0.1), 0).unwrap(), Some(false));
+    assert_eq!(s.retrieve(&high_risk(2, [50, 2000, 300]), 1).unwrap()[0].effective, Some(false));
+    // …the horizon says clearance was restored without a collision: good.
+    assert!(s.insert_horizon(&horizon(11, 1, hybridnav_protocol::HorizonEnd::Elapsed), true, 0).unwrap());
+    assert!(!s.insert_horizon(&horizon(99, 1, hybridnav_protocol::HorizonEnd::Elapsed), true, 0).unwrap(), "unknown");
+    assert_eq!(s.retrieve(&high_risk(2, [50, 2000, 300]), 1).unwrap()[0].effective, Some(true));
+    assert_eq!(s.counts().unwrap().horizons, 1);
+}
+
+#[test]
+fn a_version_1_store_is_migrated_with_its_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("rag.sqlite");
+    {
+        let c = Connection::open(&path).unwrap();
+        c.execute_batch(SCHEMA).unwrap();
+        c.pragma_update(None, "user_version", 1).unwrap();
+    }
+    let mut s = Store::open(&path, StoreOptions::default()).unwrap();
+    s.insert_situation(&high_risk(1, [50, 2000, 300]), 0, 0).unwrap();
+    s.insert_advice(&advice(11, 1), "a", 0).unwrap();
+    assert!(s.insert_horizon(&horizon(11, 1, hybridnav_protocol::HorizonEnd::Collision), false, 0).unwrap());
+    drop(s);
+    let v: i64 = Connection::open(&path).unwrap().pragma_query_value(None, "user_version", |r| r.get(0)).unwrap();
+    assert_eq!(v, SCHEMA_VERSION);
 }
 
 #[test]

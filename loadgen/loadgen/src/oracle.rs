@@ -1,0 +1,240 @@
+//! The advice oracle: at a trigger, fork the world and the controller and try
+//! every answer.
+//!
+//! For each candidate the trigger admits ([`hybridnav_advice::candidates`]:
+//! each shield-allowed action, each escape sequence, each parameter direction,
+//! each speed) — and for "no advice at all" — a copy of the world (same seed,
+//! same movers, the same future sensor noise) and of the controller (same
+//! table, ε, windows, open horizons) runs on: the candidate is handed to the
+//! controller `delay_ms` after the trigger, the local policy drives
+//! afterwards, and the decision function stays quiet. The controller's own
+//! Horizon frame for that trigger is the rollout's result, scored by
+//! [`hybridnav_firmware::horizon::score`] (the horizon's return) and labelled
+//! by [`hybridnav_firmware::horizon::label`] — the same measurement the MCU
+//! sends for the real advice.
+//!
+//! The best-scoring candidate is the oracle's answer; every candidate within
+//! `tolerance` of it is an acceptable one ("agrees with the oracle"); a
+//! candidate's regret is the best score minus its own. All candidates arrive
+//! at the same moment, so the oracle ranks content; what latency costs is
+//! measured by the experiment's ablations (rules delayed by the model's
+//! latency), not here.
+
+use crate::decisions::describe;
+use hybridnav_advice::{Answer, candidates, to_advice};
+use hybridnav_firmware::horizon::{LabelRules, label, score};
+use hybridnav_firmware::{Controller, MotorCommand};
+use hybridnav_protocol::{AdviceSource, Horizon, Message, Trigger, encode_to_vec};
+use hybridnav_sim::World;
+use serde::Serialize;
+
+/// How the oracle rolls out.
+#[derive(Debug, Clone, Copy)]
+pub struct OracleOptions {
+    /// When a candidate reaches the controller after the trigger, ms (rounded
+    /// up to a 10 ms step; at least the next step).
+    pub delay_ms: u64,
+    /// Candidates within this of the best score are acceptable.
+    pub tolerance: f32,
+}
+
+impl Default for OracleOptions {
+    fn default() -> Self {
+        Self { delay_ms: 10, tolerance: 0.1 }
+    }
+}
+
+/// One candidate's rollout.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Candidate {
+    /// What it asks ([`describe`] of its advice).
+    pub advice: String,
+    /// The answer as the model would write it.
+    pub answer: String,
+    /// Its horizon's return.
+    pub score: f32,
+    /// Its horizon's label.
+    pub good: bool,
+}
+
+/// The oracle's verdict on one trigger.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct OracleLabel {
+    /// Every candidate, in [`candidates`] order.
+    pub candidates: Vec<Candidate>,
+    /// The best one's advice.
+    pub best: String,
+    /// Its score.
+    pub best_score: f32,
+    /// The score with no advice at all (the local policy alone).
+    pub no_advice_score: f32,
+    /// The acceptance tolerance used.
+    pub tolerance: f32,
+}
+
+impl OracleLabel {
+    /// The regret of an advice (by [`describe`]), if it is a candidate.
+    pub fn regret(&self, advice: &str) -> Option<f32> {
+        self.candidates.iter().find(|c| c.advice == advice).map(|c| self.best_score - c.score)
+    }
+}
+
+/// Advice ids of rollouts: far from the worker's (which start at the clock's
+/// low bits), and never 0 (which a Horizon uses for "no advice").
+const ROLLOUT_ADVICE_ID: u32 = 0xfff0_0000;
+
+/// Runs one rollout: `ctl` and `world` as they were right after the step that
+/// sent trigger `trigger_id` at `now_us`, whose motor command `motor` is still
+/// to be driven; `advice` (wire bytes) reaches the controller `delay_ms` later.
+pub fn rollout(
+    mut ctl: Controller<'_>,
+    mut world: World,
+    motor: MotorCommand,
+    now_us: u64,
+    advice: Option<&[u8]>,
+    delay_ms: u64,
+    trigger_id: u32,
+) -> Option<Horizon> {
+    ctl.set_assistance(false);
+    let find = |frames: &[u8]| {
+        let mut d: hybridnav_protocol::Decoder = hybridnav_protocol::Decoder::new();
+        d.feed(frames).find_map(|r| match r {
+            Ok(Message::Horizon(h)) if h.trigger_id == trigger_id => Some(h),
+            _ => None,
+        })
+    };
+    let deliver_at = now_us + delay_ms.max(10).div_ceil(10) * 10_000;
+    let mut advice = advice;
+    let mut t = now_us;
+    let mut motor = motor;
+    // Enough steps for the longest horizon, with a margin.
+    for _ in 0..(u64::from(ctl.config().advice.horizon_ms) / 10 + 20) {
+        let res = world.step(motor, 0.01);
+        if let Some(end) = res.end() {
+            return find(ctl.end_episode(end, t));
+        }
+        t += 10_000;
+        if t >= deliver_at
+            && let Some(bytes) = advice.take()
+        {
+            ctl.receive(bytes);
+        }
+        let readings = world.sense();
+        let out = ctl.step(&readings, t);
+        if let Some(h) = find(out.frames) {
+            return Some(h);
+        }
+        motor = out.motor;
+    }
+    None
+}
+
+/// Rolls out every candidate answer to `trigger` (see the module docs).
+pub fn label_trigger(
+    ctl: &Controller<'_>,
+    world: &World,
+    motor: MotorCommand,
+    now_us: u64,
+    trigger: &Trigger,
+    opts: &OracleOptions,
+) -> Option<OracleLabel> {
+    let rules = LabelRules::default();
+    let none = rollout(ctl.clone(), world.clone(), motor, now_us, None, opts.delay_ms, trigger.id)?;
+    let mut out = Vec::new();
+    for (i, a) in candidates(trigger).iter().enumerate() {
+        let advice = to_advice(trigger, a, ROLLOUT_ADVICE_ID + i as u32, 0, AdviceSource::Llm);
+        let bytes = encode_to_vec(&Message::Advice(advice.clone())).ok()?;
+        let Some(h) = rollout(ctl.clone(), world.clone(), motor, now_us, Some(&bytes), opts.delay_ms, trigger.id)
+        else {
+            continue;
+        };
+        out.push(Candidate { advice: describe(&advice), answer: a.text(), score: score(&h), good: label(&h, &rules) });
+    }
+    let best = out.iter().max_by(|a, b| a.score.total_cmp(&b.score))?.clone();
+    Some(OracleLabel {
+        candidates: out,
+        best: best.advice,
+        best_score: best.score,
+        no_advice_score: score(&none),
+        tolerance: opts.tolerance,
+    })
+}
+
+/// The advice the rule-based advisor gives to `t`, as [`describe`] writes it.
+pub fn rules_advice(t: &Trigger) -> String {
+    let a: Answer = hybridnav_advice::fallback(t);
+    describe(&to_advice(t, &a, 1, 0, AdviceSource::Fallback))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hybridnav_firmware::config::ControllerConfig;
+    use hybridnav_firmware::{PolicyKind, Readings};
+    use hybridnav_protocol::Situation;
+    use hybridnav_sim::map::Cell;
+    use hybridnav_sim::{OccupancyGrid, Point, Pose, Scenario, WorldConfig};
+    use std::sync::Arc;
+
+    /// A 4 m × 4 m room, free but for a wall across x = 1.0 m from y = −2 to
+    /// y = 0.25 m: the robot at the origin faces the wall (0.29 m to its
+    /// face, inside the shield's Close band after a few steps) with the left
+    /// (positive y) open beyond y = 0.25 m.
+    fn wall_ahead_left_open() -> Arc<OccupancyGrid> {
+        let res = 0.05;
+        let (w, h) = (80usize, 80usize);
+        let mut cells = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (wx, wy) = (-2.0 + (x as f64 + 0.5) * res, -2.0 + (y as f64 + 0.5) * res);
+                let wall = (0.35..0.45).contains(&wx) && wy < 0.15;
+                let border = x == 0 || y == 0 || x == w - 1 || y == h - 1;
+                cells.push(if wall || border { Cell::Occupied } else { Cell::Free });
+            }
+        }
+        Arc::new(OccupancyGrid::from_cells(w, h, res, Point::new(-2.0, -2.0), cells).unwrap())
+    }
+
+    #[test]
+    fn with_a_wall_ahead_and_the_left_open_turning_left_beats_driving_forward() {
+        let grid = wall_ahead_left_open();
+        let goal = Point::new(1.5, 0.0);
+        let mut world =
+            World::with_config(grid, Pose::new(0.0, 0.0, 0.0), goal, Scenario::Static, 3, WorldConfig::default())
+                .unwrap();
+        let mut cfg = ControllerConfig::default();
+        cfg.decision.situation_enabled = [false; 7];
+        cfg.decision.situation_enabled[Situation::NavigationOptimization.index()] = true;
+        cfg.decision.navigation_margin = 1.0;
+        cfg.decision.cooldown_ms = [0; 7];
+        let mut ctl = Controller::new(cfg, PolicyKind::QLearning, 3);
+        ctl.set_epsilon(0.0);
+        // Drive (greedy on an empty table: forward) until the navigation trigger
+        // fires with the wall within Medium range.
+        let mut t = 0u64;
+        let (trigger, motor) = loop {
+            t += 10_000;
+            assert!(t < 20_000_000, "no trigger");
+            let r: Readings = world.sense();
+            let out = ctl.step(&r, t);
+            let motor = out.motor;
+            let trig = {
+                let mut d: hybridnav_protocol::Decoder = hybridnav_protocol::Decoder::new();
+                d.feed(out.frames).find_map(|r| match r {
+                    Ok(Message::Trigger(tr)) => Some(tr),
+                    _ => None,
+                })
+            };
+            if let Some(tr) = trig {
+                break (tr, motor);
+            }
+            world.step(motor, 0.01);
+        };
+        let l = label_trigger(&ctl, &world, motor, t, &trigger, &OracleOptions::default()).unwrap();
+        let s = |a: &str| l.candidates.iter().find(|c| c.advice == a).map(|c| c.score).unwrap();
+        assert!(s("left") > s("forward"), "{l:#?}");
+        assert!(s("left") > s("right"), "{l:#?}");
+        assert_eq!(l.regret("left"), Some(l.best_score - s("left")));
+        assert!(l.candidates.iter().find(|c| c.advice == "forward").is_some_and(|c| !c.good), "{l:#?}");
+    }
+}
