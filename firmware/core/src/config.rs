@@ -52,7 +52,8 @@ pub struct LearningConfig {
     pub epsilon_start: f32,
     /// ε multiplier per episode. Paper: 0.995.
     pub epsilon_decay: f32,
-    /// ε floor. The algorithm listing says 0.01, Table 1 says 0.1; default 0.01.
+    /// ε floor. The paper's algorithm listing says 0.01, its Tables 1 and 4 say
+    /// 0.1; default 0.1, the tables' value.
     pub epsilon_min: f32,
     /// 100 Hz steps per agent step: the policy chooses (and the table learns) at
     /// 100 Hz / `agent_period_steps`. Default 10 (10 Hz): with γ = 0.9 the
@@ -70,7 +71,7 @@ impl Default for LearningConfig {
             gamma: 0.9,
             epsilon_start: 1.0,
             epsilon_decay: 0.995,
-            epsilon_min: 0.01,
+            epsilon_min: 0.1,
             agent_period_steps: 10,
             learn: true,
         }
@@ -228,6 +229,10 @@ pub struct AdviceConfig {
     /// Horizon frame (see [`crate::horizon`]). Default 3 s: the time a turn
     /// needs to clear an obstacle and the robot to drive ~0.5 m past it.
     pub horizon_ms: u16,
+    /// Whether advised ε, α and speed are lent for the advice's TTL (true) or
+    /// kept until another advice changes them (false: the behaviour before
+    /// parameters were lent, for the experiment's ablation). Default true.
+    pub lend_parameters: bool,
 }
 
 impl Default for AdviceConfig {
@@ -243,6 +248,7 @@ impl Default for AdviceConfig {
             alpha_range: (0.01, 0.5),
             speed_range: (0.2, 1.0),
             horizon_ms: 3_000,
+            lend_parameters: true,
         }
     }
 }

@@ -94,6 +94,21 @@ pub struct GoalFix {
     pub distance_m: f32,
 }
 
+/// One ToF read as the loop uses it: "no target" (8190/8191) is the maximum
+/// range, other values are clamped to [min, max] range; `None` for a fault or
+/// a value no sensor can send (above 8191). The simulator's DQN training uses
+/// the same function, so the network learns on what the firmware will feed it.
+pub fn sanitise_reading(r: Reading, s: &crate::config::SensorConfig) -> Option<u16> {
+    match r {
+        // 8190/8191: the VL53L0X's "no target in range".
+        Ok(8190..=8191) => Some(s.max_range_mm),
+        // Nothing above 8191 can come from the sensor: a corrupt read.
+        Ok(v) if v > 8191 => None,
+        Ok(v) => Some(v.clamp(s.min_range_mm, s.max_range_mm)),
+        Err(_) => None,
+    }
+}
+
 /// The inputs of one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Readings {
@@ -234,6 +249,8 @@ pub struct Controller<'a> {
     last_advised: Option<Action>,
     acc_reward: f32,
     last_reward: f32,
+    episode_return: f32,
+    last_episode_return: f32,
     recent_rewards: Deque<f32, 16>,
     prev_goal_m: Option<f32>,
     last_action: Action,
@@ -280,6 +297,8 @@ impl<'a> Controller<'a> {
             last_advised: None,
             acc_reward: 0.0,
             last_reward: 0.0,
+            episode_return: 0.0,
+            last_episode_return: 0.0,
             recent_rewards: Deque::new(),
             prev_goal_m: None,
             last_action: Action::Stop,
@@ -365,6 +384,12 @@ impl<'a> Controller<'a> {
         &self.counters
     }
 
+    /// The return (sum of agent-step rewards, terminal reward included) of the
+    /// last completed episode.
+    pub fn last_episode_return(&self) -> f32 {
+        self.last_episode_return
+    }
+
     /// Completed episodes.
     pub fn episode(&self) -> u32 {
         self.episode
@@ -433,15 +458,7 @@ impl<'a> Controller<'a> {
         let mut d = [0u16; 3];
         let mut ok = true;
         for i in 0..3 {
-            let v = match tof[i] {
-                // 8190/8191: the VL53L0X's "no target in range".
-                Ok(8190..=8191) => Some(s.max_range_mm),
-                // Nothing above 8191 can come from the sensor: a corrupt read.
-                Ok(v) if v > 8191 => None,
-                Ok(v) => Some(v.clamp(s.min_range_mm, s.max_range_mm)),
-                Err(_) => None,
-            };
-            match v {
+            match sanitise_reading(tof[i], s) {
                 Some(v) => {
                     self.sensors.last_good[i] = v;
                     self.sensors.fail_streak[i] = 0;
@@ -554,8 +571,14 @@ impl<'a> Controller<'a> {
         }
         let until = self.steps + u64::from(v.ttl_ms).div_ceil(10).max(1);
         for (which, value) in [(LENT_EPSILON, v.epsilon), (LENT_ALPHA, v.alpha), (LENT_SPEED, v.speed)] {
-            if let Some(x) = value {
-                self.lent[which] = Some((x, until));
+            match value {
+                Some(x) if self.cfg.advice.lend_parameters => self.lent[which] = Some((x, until)),
+                Some(x) => match which {
+                    LENT_EPSILON => self.epsilon = x,
+                    LENT_ALPHA => self.alpha = x,
+                    _ => self.speed = x,
+                },
+                None => {}
             }
         }
         self.horizon_advice(v.trigger_id, v.advice_id);
@@ -593,6 +616,7 @@ impl<'a> Controller<'a> {
             self.decision.observe_td(u.td_error);
         }
         if self.prev.is_some() {
+            self.episode_return += r;
             if let Some(a) = self.advice.as_mut() {
                 a.add_reward(r);
             }
@@ -865,6 +889,7 @@ impl<'a> Controller<'a> {
         }
         self.episode = self.episode.wrapping_add(1);
         self.episode_step = 0;
+        self.last_episode_return = core::mem::take(&mut self.episode_return);
         self.prev = None;
         self.last_advised = None;
         self.prev_goal_m = None;

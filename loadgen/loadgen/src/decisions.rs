@@ -76,6 +76,13 @@ pub struct DecisionRecord {
     pub model_advice: Option<String>,
     /// The oracle's verdict (`--oracle`).
     pub oracle: Option<OracleLabel>,
+    /// The model's log-probability margin of its choice (candidate scoring).
+    pub model_margin: Option<f32>,
+    /// Why the fallback gave the final answer, if it did (`deadline`, `margin`, …).
+    pub fallback_reason: Option<&'static str>,
+    /// The trigger itself.
+    #[serde(skip)]
+    pub trigger: Option<Trigger>,
 }
 
 impl DecisionRecord {
@@ -215,6 +222,9 @@ impl Decisions {
             rules_advice: Some(crate::oracle::rules_advice(t)),
             model_advice: None,
             oracle: None,
+            model_margin: None,
+            fallback_reason: None,
+            trigger: Some(t.clone()),
         });
     }
 
@@ -251,6 +261,20 @@ impl Decisions {
         r.score = Some(score(h));
         r.end = Some(end_name(h.end));
         r.horizon = Some(h.clone());
+    }
+
+    /// What the advice topic says of an advice: the model's margin, the
+    /// fallback's reason (final answers only).
+    pub fn bus_advice(&mut self, a: &hybridnav_bus::BusAdvice) {
+        if a.source == AdviceSource::Rules as u8 {
+            return;
+        }
+        let Some(r) = self.by_trigger.get(&a.trigger_id).and_then(|i| self.records.get_mut(*i)) else { return };
+        if a.round == 0 {
+            r.model_margin = a.margin.is_finite().then_some(a.margin);
+            let reason = a.fallback_reason();
+            r.fallback_reason = (reason != hybridnav_bus::FallbackReason::None).then(|| reason.name());
+        }
     }
 
     /// Attaches the oracle's verdict to a trigger's record.

@@ -77,8 +77,8 @@ pub fn print_summary(reports: &[&SimReport]) {
     row("time to goal, s", reports.iter().map(|r| f(r.mean_time_to_goal_s, false)).collect());
     row("BARN score", reports.iter().map(|r| r.barn_score.map_or("-".into(), |b| format!("{b:.3}"))).collect());
     row(
-        "LLM calls / fallbacks",
-        reports.iter().map(|r| format!("{} / {}", r.llm_calls - r.fallbacks, r.fallbacks)).collect(),
+        "advice model/fallback/rules",
+        reports.iter().map(|r| format!("{} / {} / {}", r.advice_llm, r.advice_fallback, r.advice_rules)).collect(),
     );
     row(
         "trigger->advice p50/p99",

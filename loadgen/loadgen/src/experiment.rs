@@ -1,42 +1,147 @@
-//! `loadgen experiment`: the paper's experiment (Table 3) in the simulator —
-//! Q, Q+LLM, DQN and DQN+LLM, static and dynamic, over several maps, with 95 %
-//! confidence intervals, next to the paper's numbers.
+//! `loadgen experiment`: the paper's experiment (Table 3) in the simulator, at
+//! a scale that can tell methods apart, on maps that trained nothing.
 //!
-//! Per scenario and map, a Q-table is first trained with plain Q-learning
-//! (`--train-episodes`); Q and Q+LLM then both start from copies of it, on the
-//! same worlds (same seed). The DQN methods run the firmware's shipped weight
-//! blob (hand-set, not trained: see `firmware/core/examples/write_reactive_blob.rs`).
-//! Every metric is the one `hybridnav-sim::metrics` defines.
+//! * **Split.** `--train-maps` train and tune: the Q-table (plain Q-learning,
+//!   `--train-episodes` episodes cycling over them), the RAG store of every
+//!   advised cell (`--store-episodes` advised episodes per training map), and
+//!   (elsewhere) the DQN and the model's margin thresholds. `--maps` are only
+//!   measured. Both lists are in the results.
+//! * **Cells.** Each (method, scenario) starts, on every measured map, from a
+//!   copy of the scenario's trained table (Q methods) or the DQN blob, on the
+//!   same worlds (`--episodes` per map, the same seeds for every method), with
+//!   a RAG store of its own (`services/<cell>/`), filled on training maps
+//!   first; the table keeps learning across a map's episodes, as on the robot.
+//! * **Comparisons.** Each advised method against its base (Q or DQN) and
+//!   against the rules alone, paired by map and episode: the mean difference in
+//!   success and collision with a percentile-bootstrap 95 % interval.
+//! * **Ablations** (`--ablations`): the Q+LLM cell with one lever of the advice
+//!   work removed at a time (docs/experiment.md lists them).
+//! * **Learning curve** (`--curve-episodes`): Q and Q+LLM from an empty table,
+//!   success and return per block of episodes.
+//! * Output in `--out`: `results.md` (Table 3 layout beside the paper's),
+//!   `results.csv`, `episodes.jsonl`, `results.json`, plots (`success.svg`,
+//!   `collision.svg`, `trajectories-<method>-<scenario>.svg`, `learning-curve.svg`).
+//!
+//! Non-LLM methods are bit-for-bit reproducible from config and seed.
 
-use crate::sim::{self, EpisodeRecord, Method, ScenarioArg, SimOptions, SimReport};
-use crate::{service_config, start_goal, write_json};
-use anyhow::Context;
+use crate::calibrate::{Calibration, calibrate};
+use crate::plot::{self, Bar};
+use crate::sim::{self, EpisodeRecord, Method, ScenarioArg, SimOptions, SimReport, SimRun};
+use crate::{service_config, start_goal, write_json, write_jsonl};
+use anyhow::{Context, bail};
 use clap::Args;
-use hybridnav_sim::metrics::{Estimate, mean_interval, wilson_interval};
+use hybridnav_config::{Config, Labels};
+use hybridnav_firmware::ControllerConfig;
+use hybridnav_sim::metrics::{Estimate, mean_interval, paired_bootstrap, wilson_interval};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// Training and tuning maps by default: every other BARN development world.
+pub const TRAIN_MAPS: &str = "loadgen/maps/barn-dev/barn_1.yaml,loadgen/maps/barn-dev/barn_61.yaml,\
+loadgen/maps/barn-dev/barn_121.yaml,loadgen/maps/barn-dev/barn_181.yaml,loadgen/maps/barn-dev/barn_241.yaml";
+/// Measured maps by default: the other five.
+pub const MEASURED_MAPS: &str = "loadgen/maps/barn-dev/barn_31.yaml,loadgen/maps/barn-dev/barn_91.yaml,\
+loadgen/maps/barn-dev/barn_151.yaml,loadgen/maps/barn-dev/barn_211.yaml,loadgen/maps/barn-dev/barn_271.yaml";
+
+/// Learning curves by method: (episodes so far, success rate, mean return) per block.
+type Curves = BTreeMap<String, Vec<(f64, f64, f64)>>;
+
+/// One lever of the advice work taken away from Q+LLM.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// The rules alone, each answer held back by the model's measured latency
+    /// (timing vs content).
+    RulesDelayed,
+    /// No anytime advice: the urgent situations wait for the model.
+    NoAnytime,
+    /// Advised ε, α and speed kept until changed, as before they were lent.
+    PermanentParams,
+    /// Prompts without the rules' facts.
+    NoFacts,
+    /// Labels by "the mean reward rose", every ineffective advice corrected.
+    RewardLabels,
+    /// No store filled on training maps before measuring (so no oracle
+    /// examples and no calibration either).
+    EmptyStore,
+    /// Generated answers instead of candidate scoring.
+    Generate,
+    /// No margin thresholds: the model's answer is always used.
+    NoCalibration,
+    /// The store holds the robot's own training experience, not the oracle's best answers.
+    NoOracleExamples,
+}
+
+impl Ablation {
+    fn name(self) -> &'static str {
+        match self {
+            Ablation::RulesDelayed => "rules-delayed",
+            Ablation::NoAnytime => "no-anytime",
+            Ablation::PermanentParams => "permanent-params",
+            Ablation::NoFacts => "no-facts",
+            Ablation::RewardLabels => "reward-labels",
+            Ablation::EmptyStore => "empty-store",
+            Ablation::Generate => "generate",
+            Ablation::NoCalibration => "no-calibration",
+            Ablation::NoOracleExamples => "no-oracle-examples",
+        }
+    }
+}
 
 /// Flags of `loadgen experiment`.
 #[derive(Args, Debug, Clone)]
 pub struct ExperimentArgs {
-    /// Maps (comma-separated YAML paths); start and goal from their .start_goal files.
-    #[arg(long, value_delimiter = ',', default_value = "loadgen/maps/barn-dev/barn_1.yaml")]
+    /// Training and tuning maps (comma-separated YAML paths): they train the
+    /// Q-table and fill the stores, and are never measured.
+    #[arg(long, value_delimiter = ',', default_value = TRAIN_MAPS)]
+    train_maps: Vec<PathBuf>,
+    /// Measured maps; start and goal from their .start_goal files.
+    #[arg(long, value_delimiter = ',', default_value = MEASURED_MAPS)]
     maps: Vec<PathBuf>,
     /// Methods.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "q,q-llm,dqn,dqn-llm")]
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "q,q-llm,q-rules,dqn,dqn-llm,dqn-rules")]
     methods: Vec<Method>,
     /// Scenarios.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "static,dynamic")]
     scenarios: Vec<ScenarioArg>,
-    /// Measured episodes per method, scenario and map.
+    /// Measured episodes per method, scenario and measured map (each a seed of its own).
     #[arg(long, default_value_t = 10)]
     episodes: usize,
-    /// Plain Q-learning training episodes per scenario and map.
+    /// Plain Q-learning training episodes per scenario, cycling over the training maps.
     #[arg(long, default_value_t = 2000)]
     train_episodes: usize,
+    /// Advised episodes per training map that fill each advised cell's RAG store first.
+    #[arg(long, default_value_t = 4)]
+    store_episodes: usize,
+    /// Q+LLM with one lever removed at a time (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    ablations: Vec<Ablation>,
+    /// Measured episodes per map of each ablation cell.
+    #[arg(long, default_value_t = 6)]
+    ablation_episodes: usize,
+    /// Rules delayed by this much, ms; 0: by the Q+LLM cell's measured median
+    /// trigger-to-final latency (or 400 ms if it did not run).
+    #[arg(long, default_value_t = 0)]
+    rules_delay_ms: u64,
+    /// Learning curve: Q and Q+LLM from an empty table for this many episodes
+    /// (static, cycling over the measured maps); 0: skip.
+    #[arg(long, default_value_t = 0)]
+    curve_episodes: usize,
+    /// Episodes per point of the learning curve.
+    #[arg(long, default_value_t = 10)]
+    curve_block: usize,
+    /// DQN weight blob (default: the firmware's).
+    #[arg(long)]
+    dqn_blob: Option<PathBuf>,
+    /// Label every trigger of the measured advised cells with the oracle.
+    #[arg(long)]
+    oracle: bool,
+    /// Smoke profile: one training and one measured map, a few episodes, Q and Q+LLM, static.
+    #[arg(long)]
+    quick: bool,
     /// Seed.
     #[arg(long, default_value_t = 21)]
     seed: u64,
@@ -48,7 +153,41 @@ pub struct ExperimentArgs {
     config: Option<PathBuf>,
 }
 
-/// Aggregates of one (method, scenario) over all maps.
+impl ExperimentArgs {
+    fn apply_quick(&mut self) {
+        if !self.quick {
+            return;
+        }
+        self.train_maps.truncate(1);
+        self.maps.truncate(1);
+        self.methods = vec![Method::Q, Method::QLlm];
+        self.scenarios = vec![ScenarioArg::Static];
+        self.episodes = self.episodes.min(2);
+        self.train_episodes = self.train_episodes.min(20);
+        self.store_episodes = self.store_episodes.min(1);
+        self.ablation_episodes = self.ablation_episodes.min(1);
+        self.curve_episodes = self.curve_episodes.min(4);
+        self.curve_block = self.curve_block.min(2);
+    }
+}
+
+/// One measured episode, as written to `episodes.jsonl` and `results.csv`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// The cell: method, or method/ablation.
+    pub cell: String,
+    /// Scenario.
+    pub scenario: ScenarioArg,
+    /// Measured map (file stem).
+    pub map: String,
+    /// Episode index within the map's run (pairs with other cells).
+    pub index: usize,
+    /// The episode.
+    #[serde(flatten)]
+    pub episode: EpisodeRecord,
+}
+
+/// Aggregates of one cell over all measured maps.
 #[derive(Debug, Clone, Serialize)]
 pub struct Cell {
     /// Episodes.
@@ -65,26 +204,30 @@ pub struct Cell {
     pub deadlocks: (usize, usize),
     /// Recovery rate.
     pub recovery: Option<Estimate>,
-    /// LLM-answered / fallback advice.
-    pub advice: (u64, u64),
-    /// trigger-to-advice p50 / p99, µs (max over maps).
+    /// Mean episode return.
+    pub episode_return: Option<Estimate>,
+    /// Advice: model / fallback / provisional rules.
+    pub advice: (u64, u64, u64),
+    /// Model-answer latency p50 / p99 over maps, µs (trigger-to-final with
+    /// anytime advice, else trigger-to-advice; max over maps).
+    pub model_latency_us: (u64, u64),
+    /// Trigger-to-first-answer p50 / p99, µs (max over maps).
     pub trigger_to_advice_us: (u64, u64),
 }
 
-fn aggregate(eps: &[EpisodeRecord], reports: &[&SimReport]) -> Cell {
-    let n = eps.len();
-    let count = |o: &str| eps.iter().filter(|e| e.outcome == o).count();
-    let times: Vec<f64> = eps.iter().filter_map(|e| e.time_to_goal_s).collect();
-    let dl: usize = eps.iter().map(|e| e.deadlocks).sum();
-    let rec: usize = eps.iter().map(|e| e.deadlocks_recovered).sum();
-    let t2a = |q: fn(&crate::latency::LatencySummary) -> u64| {
-        reports
-            .iter()
-            .filter_map(|r| r.latency_us.get("trigger_to_advice"))
-            .filter(|s| s.count > 0)
-            .map(q)
-            .max()
-            .unwrap_or(0)
+fn aggregate(rows: &[&Row], reports: &[&SimReport]) -> Cell {
+    let n = rows.len();
+    let count = |o: &str| rows.iter().filter(|r| r.episode.outcome == o).count();
+    let times: Vec<f64> = rows.iter().filter_map(|r| r.episode.time_to_goal_s).collect();
+    let returns: Vec<f64> = rows.iter().map(|r| f64::from(r.episode.episode_return)).collect();
+    let dl: usize = rows.iter().map(|r| r.episode.deadlocks).sum();
+    let rec: usize = rows.iter().map(|r| r.episode.deadlocks_recovered).sum();
+    let lat = |path: &str, q: fn(&crate::latency::LatencySummary) -> u64| {
+        reports.iter().filter_map(|r| r.latency_us.get(path)).filter(|s| s.count > 0).map(q).max().unwrap_or(0)
+    };
+    let final_or_first = |q: fn(&crate::latency::LatencySummary) -> u64| {
+        let f = lat("trigger_to_final", q);
+        if f > 0 { f } else { lat("trigger_to_advice", q) }
     };
     Cell {
         episodes: n,
@@ -94,17 +237,66 @@ fn aggregate(eps: &[EpisodeRecord], reports: &[&SimReport]) -> Cell {
         time_to_goal_s: mean_interval(&times),
         deadlocks: (dl, rec),
         recovery: wilson_interval(rec, dl),
-        advice: (reports.iter().map(|r| r.llm_calls - r.fallbacks).sum(), reports.iter().map(|r| r.fallbacks).sum()),
-        trigger_to_advice_us: (t2a(|s| s.p50), t2a(|s| s.p99)),
+        episode_return: mean_interval(&returns),
+        advice: (
+            reports.iter().map(|r| r.advice_llm).sum(),
+            reports.iter().map(|r| r.advice_fallback).sum(),
+            reports.iter().map(|r| r.advice_rules).sum(),
+        ),
+        model_latency_us: (final_or_first(|s| s.p50), final_or_first(|s| s.p99)),
+        trigger_to_advice_us: (lat("trigger_to_advice", |s| s.p50), lat("trigger_to_advice", |s| s.p99)),
     }
+}
+
+/// A paired comparison of two cells.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// `cell − against`.
+    pub cell: String,
+    /// The reference.
+    pub against: String,
+    /// Scenario.
+    pub scenario: ScenarioArg,
+    /// Pairs (same map, same episode index).
+    pub pairs: usize,
+    /// Success difference, with its bootstrap 95 % interval.
+    pub success: Option<Estimate>,
+    /// Collision difference.
+    pub collision: Option<Estimate>,
+}
+
+fn compare(rows: &[Row], cell: &str, against: &str, scenario: ScenarioArg, seed: u64) -> Option<Comparison> {
+    let key = |r: &Row| (r.map.clone(), r.index);
+    let base: BTreeMap<_, &Row> =
+        rows.iter().filter(|r| r.cell == against && r.scenario == scenario).map(|r| (key(r), r)).collect();
+    let mut ds = Vec::new();
+    let mut dc = Vec::new();
+    for r in rows.iter().filter(|r| r.cell == cell && r.scenario == scenario) {
+        if let Some(b) = base.get(&key(r)) {
+            let is = |r: &Row, o: &str| f64::from(u8::from(r.episode.outcome == o));
+            ds.push(is(r, "success") - is(b, "success"));
+            dc.push(is(r, "collision") - is(b, "collision"));
+        }
+    }
+    if ds.is_empty() {
+        return None;
+    }
+    Some(Comparison {
+        cell: cell.into(),
+        against: against.into(),
+        scenario,
+        pairs: ds.len(),
+        success: paired_bootstrap(&ds, 10_000, seed),
+        collision: paired_bootstrap(&dc, 10_000, seed ^ 1),
+    })
 }
 
 /// The paper's Table 3, by (method, scenario): recovery, time to goal (s),
 /// collision, success.
-fn paper(method: Method, scenario: ScenarioArg) -> (f64, f64, f64, f64) {
+fn paper(method: Method, scenario: ScenarioArg) -> Option<(f64, f64, f64, f64)> {
     use Method::*;
     use ScenarioArg::*;
-    match (method, scenario) {
+    Some(match (method, scenario) {
         (Q, Static) => (0.55, 45.0, 0.18, 0.72),
         (QLlm, Static) => (0.88, 30.0, 0.07, 0.91),
         (Dqn, Static) => (0.70, 35.0, 0.12, 0.85),
@@ -113,7 +305,8 @@ fn paper(method: Method, scenario: ScenarioArg) -> (f64, f64, f64, f64) {
         (QLlm, Dynamic) => (0.81, 38.0, 0.11, 0.87),
         (Dqn, Dynamic) => (0.62, 44.0, 0.17, 0.78),
         (DqnLlm, Dynamic) => (0.89, 31.0, 0.08, 0.91),
-    }
+        (QRules | DqnRules, _) => return None,
+    })
 }
 
 fn pct(e: &Option<Estimate>) -> String {
@@ -126,6 +319,16 @@ fn pct(e: &Option<Estimate>) -> String {
     }
 }
 
+fn signed_pct(e: &Option<Estimate>) -> String {
+    match e {
+        Some(Estimate { value, ci95: Some((lo, hi)), .. }) => {
+            format!("{:+.0} [{:+.0}, {:+.0}]", value * 100.0, lo * 100.0, hi * 100.0)
+        }
+        Some(e) => format!("{:+.0}", e.value * 100.0),
+        None => "–".into(),
+    }
+}
+
 fn secs(e: &Option<Estimate>) -> String {
     match e {
         Some(Estimate { value, ci95: Some((lo, hi)), .. }) => format!("{value:.1} [{lo:.1}–{hi:.1}]"),
@@ -134,107 +337,619 @@ fn secs(e: &Option<Estimate>) -> String {
     }
 }
 
-/// Runs the experiment.
-pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
-    let t0 = Instant::now();
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let svc = service_config(a.config.as_deref())?;
-    let mut cells: BTreeMap<String, Cell> = BTreeMap::new();
-    let mut per_map: BTreeMap<String, SimReport> = BTreeMap::new();
-    for scenario in &a.scenarios {
-        let mut by_method: BTreeMap<&str, (Vec<EpisodeRecord>, Vec<SimReport>)> = BTreeMap::new();
-        for map in &a.maps {
-            let (start, goal) = start_goal(map, None, None)?;
-            let stem = map.file_stem().and_then(|s| s.to_str()).unwrap_or("map").to_string();
-            let base = SimOptions {
-                scenario: *scenario,
-                episodes: a.episodes,
-                seed: a.seed,
-                progress: true,
-                ..SimOptions::new(map.clone(), start, goal, svc.clone(), a.out.join("services"))
-            };
-            let table = a.out.join(format!("{stem}-{scenario:?}-trained.bin").to_lowercase());
-            let _ = std::fs::remove_file(&table);
-            if a.train_episodes > 0 && a.methods.iter().any(|m| !m.dqn()) {
-                println!("{stem} {scenario:?}: training {} Q-learning episodes", a.train_episodes);
-                sim::run(&SimOptions {
-                    episodes: 0,
-                    train_episodes: a.train_episodes,
-                    q_table: Some(table.clone()),
-                    seed: a.seed + 1000,
-                    progress: false,
-                    ..base.clone()
+fn stem(p: &Path) -> String {
+    p.file_stem().and_then(|s| s.to_str()).unwrap_or("map").to_string()
+}
+
+/// A cell to run: its name, method, service config, controller config and store filling.
+#[derive(Clone)]
+struct Variant {
+    name: String,
+    method: Method,
+    service: Config,
+    controller: ControllerConfig,
+    store_episodes: usize,
+    episodes: usize,
+    /// Calibrate the model's margin thresholds on the store-filling decisions.
+    calibrate: bool,
+    /// Import the oracle's best answers of the store-filling decisions into the store.
+    oracle_examples: bool,
+}
+
+/// Everything one experiment run shares.
+struct Plan {
+    a: ExperimentArgs,
+    svc: Config,
+    rows: Vec<Row>,
+    reports: BTreeMap<String, Vec<SimReport>>,
+    calibrations: BTreeMap<String, Vec<Calibration>>,
+    t0: Instant,
+}
+
+impl Plan {
+    fn base(&self, map: &Path, scenario: ScenarioArg, work_dir: PathBuf) -> anyhow::Result<SimOptions> {
+        let (start, goal) = start_goal(map, None, None)?;
+        Ok(SimOptions {
+            scenario,
+            seed: self.a.seed,
+            dqn_blob: self.a.dqn_blob.clone(),
+            ..SimOptions::new(map.to_path_buf(), start, goal, self.svc.clone(), work_dir)
+        })
+    }
+
+    fn say(&self, what: impl AsRef<str>) {
+        println!("[{:>5.0} s] {}", self.t0.elapsed().as_secs_f64(), what.as_ref());
+    }
+
+    /// Trains the scenario's Q-table on the training maps; returns its file.
+    fn train_table(&self, scenario: ScenarioArg) -> anyhow::Result<Option<PathBuf>> {
+        let table = self.a.out.join(format!("tables/q-{scenario:?}.bin").to_lowercase());
+        let _ = std::fs::remove_file(&table);
+        if self.a.train_episodes == 0 || self.a.train_maps.is_empty() {
+            return Ok(None);
+        }
+        self.say(format!(
+            "{scenario:?}: training the Q-table, {} episodes over the training maps",
+            self.a.train_episodes
+        ));
+        let chunk = 50usize;
+        let mut done = 0;
+        let mut k = 0u64;
+        while done < self.a.train_episodes {
+            let map = &self.a.train_maps[k as usize % self.a.train_maps.len()];
+            let n = chunk.min(self.a.train_episodes - done);
+            sim::run(&SimOptions {
+                episodes: 0,
+                train_episodes: n,
+                q_table: Some(table.clone()),
+                seed: self.a.seed + 1000 + k,
+                ..self.base(map, scenario, self.a.out.join("services/training"))?
+            })?;
+            done += n;
+            k += 1;
+        }
+        Ok(Some(table))
+    }
+
+    /// A fresh copy of the trained table for one run (Q methods), or none.
+    fn table_copy(&self, trained: &Option<PathBuf>, v: &Variant, tag: &str) -> anyhow::Result<Option<PathBuf>> {
+        if v.method.dqn() {
+            return Ok(None);
+        }
+        let copy = self.a.out.join(format!("tables/{}-{tag}.bin", v.name.replace('/', "-")));
+        let _ = std::fs::remove_file(&copy);
+        if let Some(t) = trained {
+            std::fs::copy(t, &copy).with_context(|| format!("cannot copy {}", t.display()))?;
+        }
+        Ok(Some(copy))
+    }
+
+    fn run_variant(&mut self, v: &Variant, scenario: ScenarioArg, trained: &Option<PathBuf>) -> anyhow::Result<()> {
+        let cell = format!("{}/{scenario:?}", v.name).to_lowercase();
+        let work = self.a.out.join("services").join(cell.replace('/', "-"));
+        let _ = std::fs::remove_dir_all(&work);
+        let mut v = v.clone();
+        if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
+            self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
+            let label = v.calibrate || v.oracle_examples;
+            let mut decisions = Vec::new();
+            for (i, map) in self.a.train_maps.clone().iter().enumerate() {
+                let q_table = self.table_copy(trained, &v, &format!("store-{i}"))?;
+                let run = sim::run(&SimOptions {
+                    method: v.method,
+                    episodes: v.store_episodes,
+                    q_table,
+                    seed: self.a.seed + 2000 + i as u64,
+                    service_config: v.service.clone(),
+                    controller: v.controller,
+                    oracle: label.then(Default::default),
+                    ..self.base(map, scenario, work.clone())?
                 })?;
+                decisions.extend(run.decisions);
             }
-            for method in &a.methods {
-                let copy = a.out.join(format!("{stem}-{scenario:?}-{}.bin", method.name()).to_lowercase());
-                let q_table = if method.dqn() {
-                    None
-                } else {
-                    // Without training, every Q method starts from a zero table.
-                    let _ = std::fs::remove_file(&copy);
-                    if table.exists() {
-                        std::fs::copy(&table, &copy)?;
-                    }
-                    Some(copy)
-                };
-                println!("{stem} {scenario:?}: {} x {} episodes", method.name(), a.episodes);
-                let r = sim::run(&SimOptions { method: *method, q_table, ..base.clone() })?.report;
-                let e = by_method.entry(method.name()).or_default();
-                e.0.extend(r.per_episode.iter().cloned());
-                e.1.push(r.clone());
-                per_map.insert(format!("{stem}/{scenario:?}/{}", method.name()).to_lowercase(), r);
+            if !decisions.is_empty() {
+                write_jsonl(
+                    &self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))),
+                    &decisions,
+                )?;
+            }
+            if v.oracle_examples {
+                let n = import_oracle_examples(&work, &decisions)?;
+                self.say(format!("{cell}: {n} oracle-labelled examples into its store"));
+            }
+            if v.calibrate {
+                let cal = calibrate(&decisions, 5);
+                for c in &cal {
+                    v.service.llm.min_margin.insert(c.situation.to_string(), c.threshold);
+                }
+                self.calibrations.insert(cell.clone(), cal);
             }
         }
-        for (m, (eps, reps)) in &by_method {
-            let refs: Vec<&SimReport> = reps.iter().collect();
-            cells.insert(format!("{m}/{scenario:?}").to_lowercase(), aggregate(eps, &refs));
+        for map in self.a.maps.clone() {
+            let m = stem(&map);
+            self.say(format!("{cell}: {m}, {} episodes", v.episodes));
+            let q_table = self.table_copy(trained, &v, &m)?;
+            let run: SimRun = sim::run(&SimOptions {
+                method: v.method,
+                episodes: v.episodes,
+                q_table,
+                service_config: v.service.clone(),
+                controller: v.controller,
+                oracle: (self.a.oracle && v.method.llm()).then(Default::default),
+                progress: true,
+                ..self.base(&map, scenario, work.clone())?
+            })?;
+            if self.a.maps.first() == Some(&map) {
+                let (start, goal) = start_goal(&map, None, None)?;
+                let p = self
+                    .a
+                    .out
+                    .join(format!("trajectories-{}-{scenario:?}.svg", v.name.replace('/', "-")).to_lowercase());
+                let title = format!("{} on {m}, {scenario:?}", v.name);
+                plot::trajectories(&p, &run.grid, start, goal, &run.traces, &title)?;
+            }
+            if !run.decisions.is_empty() {
+                let p = self.a.out.join(format!("decisions/{}-{m}.jsonl", cell.replace('/', "-")));
+                write_jsonl(&p, &run.decisions)?;
+            }
+            for (index, e) in run.report.per_episode.iter().enumerate() {
+                self.rows.push(Row { cell: v.name.clone(), scenario, map: m.clone(), index, episode: e.clone() });
+            }
+            self.reports.entry(cell.clone()).or_default().push(run.report);
+        }
+        Ok(())
+    }
+
+    /// The Q+LLM cell's median model latency, ms (for the rules-delayed ablation).
+    fn model_latency_ms(&self, scenario: ScenarioArg) -> Option<u64> {
+        let reps = self.reports.get(&format!("q-llm/{scenario:?}").to_lowercase())?;
+        let refs: Vec<&SimReport> = reps.iter().collect();
+        let c = aggregate(&[], &refs);
+        (c.model_latency_us.0 > 0).then_some(c.model_latency_us.0 / 1000)
+    }
+
+    fn ablation(&self, ab: Ablation, scenario: ScenarioArg) -> Variant {
+        let mut v = Variant {
+            name: format!("q-llm/{}", ab.name()),
+            method: Method::QLlm,
+            service: self.svc.clone(),
+            controller: ControllerConfig::default(),
+            store_episodes: self.a.store_episodes,
+            episodes: self.a.ablation_episodes,
+            calibrate: true,
+            oracle_examples: true,
+        };
+        match ab {
+            Ablation::RulesDelayed => {
+                v.method = Method::QRules;
+                let d = if self.a.rules_delay_ms > 0 {
+                    self.a.rules_delay_ms
+                } else {
+                    self.model_latency_ms(scenario).unwrap_or(400)
+                };
+                v.service.llm.rules_delay_ms = d;
+                v.service.llm.anytime.clear();
+                v.name = format!("q-rules/delayed-{d}ms");
+            }
+            Ablation::NoAnytime => v.service.llm.anytime.clear(),
+            Ablation::PermanentParams => v.controller.advice.lend_parameters = false,
+            Ablation::NoFacts => v.service.prompt.facts = false,
+            Ablation::RewardLabels => v.service.feedback.labels = Labels::Reward,
+            Ablation::EmptyStore => v.store_episodes = 0,
+            Ablation::Generate => v.service.llm.choice = hybridnav_config::Choice::Generate,
+            Ablation::NoCalibration => v.calibrate = false,
+            Ablation::NoOracleExamples => v.oracle_examples = false,
+        }
+        v
+    }
+
+    fn learning_curve(&mut self) -> anyhow::Result<Curves> {
+        let mut out = BTreeMap::new();
+        if self.a.curve_episodes == 0 {
+            return Ok(out);
+        }
+        for method in [Method::Q, Method::QLlm] {
+            self.say(format!(
+                "learning curve: {} from an empty table, {} episodes",
+                method.name(),
+                self.a.curve_episodes
+            ));
+            let table = self.a.out.join(format!("tables/curve-{}.bin", method.name()));
+            let _ = std::fs::remove_file(&table);
+            let work = self.a.out.join(format!("services/curve-{}", method.name()));
+            let _ = std::fs::remove_dir_all(&work);
+            let mut eps: Vec<EpisodeRecord> = Vec::new();
+            let mut k = 0usize;
+            while eps.len() < self.a.curve_episodes {
+                let map = &self.a.maps[k % self.a.maps.len()];
+                let n = self.a.curve_block.min(self.a.curve_episodes - eps.len());
+                let r = sim::run(&SimOptions {
+                    method,
+                    episodes: n,
+                    q_table: Some(table.clone()),
+                    seed: self.a.seed + 3000 + k as u64,
+                    ..self.base(map, ScenarioArg::Static, work.clone())?
+                })?;
+                eps.extend(r.report.per_episode);
+                k += 1;
+            }
+            let blocks: Vec<(f64, f64, f64)> = eps
+                .chunks(self.a.curve_block.max(1))
+                .enumerate()
+                .map(|(i, b)| {
+                    let n = b.len() as f64;
+                    let s = b.iter().filter(|e| e.outcome == "success").count() as f64 / n;
+                    let ret = b.iter().map(|e| f64::from(e.episode_return)).sum::<f64>() / n;
+                    (((i + 1) * self.a.curve_block) as f64, s, ret)
+                })
+                .collect();
+            out.insert(method.name().to_string(), blocks);
+        }
+        Ok(out)
+    }
+}
+
+fn variants(a: &ExperimentArgs, svc: &Config) -> Vec<Variant> {
+    a.methods
+        .iter()
+        .map(|m| Variant {
+            name: m.name().to_string(),
+            method: *m,
+            service: svc.clone(),
+            controller: ControllerConfig::default(),
+            store_episodes: a.store_episodes,
+            episodes: a.episodes,
+            calibrate: true,
+            oracle_examples: true,
+        })
+        .collect()
+}
+
+/// Puts the oracle's best answer of every labelled training decision into the
+/// cell's store (`services/<cell>/rag.sqlite`) as a verified example.
+fn import_oracle_examples(work: &Path, decisions: &[crate::decisions::DecisionRecord]) -> anyhow::Result<usize> {
+    let rows: Vec<_> = decisions
+        .iter()
+        .filter_map(|d| {
+            let o = d.oracle.as_ref()?;
+            let best = o.candidates.iter().find(|c| c.advice == o.best)?;
+            Some((d.trigger.clone()?, best.answer.clone(), true))
+        })
+        .collect();
+    let path = work.join("rag.sqlite");
+    let mut store =
+        hybridnav_rag::Store::open(&path, hybridnav_rag::StoreOptions { index: false, ..Default::default() })
+            .with_context(|| format!("cannot open {}", path.display()))?;
+    Ok(store.import_labelled(&rows, 0)?)
+}
+
+fn comparisons(plan: &Plan) -> Vec<Comparison> {
+    let cells: Vec<String> = {
+        let mut v: Vec<String> = plan.rows.iter().map(|r| r.cell.clone()).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    let mut out = Vec::new();
+    for scenario in &plan.a.scenarios {
+        for (cell, against) in [
+            ("q-llm", "q"),
+            ("q-rules", "q"),
+            ("q-llm", "q-rules"),
+            ("dqn-llm", "dqn"),
+            ("dqn-rules", "dqn"),
+            ("dqn-llm", "dqn-rules"),
+        ] {
+            if let Some(c) = compare(&plan.rows, cell, against, *scenario, plan.a.seed) {
+                out.push(c);
+            }
+        }
+        for c in cells.iter().filter(|c| c.starts_with("q-llm/") || c.starts_with("q-rules/")) {
+            if let Some(x) = compare(&plan.rows, c, "q-llm", *scenario, plan.a.seed) {
+                out.push(x);
+            }
         }
     }
-    write_json(&a.out.join("results.json"), &serde_json::json!({ "cells": cells, "runs": per_map }))?;
+    out
+}
+
+fn csv(rows: &[Row]) -> String {
+    let mut s = String::from(
+        "cell,scenario,map,index,episode,outcome,duration_s,time_to_goal_s,deadlocks,deadlocks_recovered,barn_score,distance_m,triggers,advice,fallbacks,epsilon,return\n",
+    );
+    for r in rows {
+        let e = &r.episode;
+        let _ = writeln!(
+            s,
+            "{},{:?},{},{},{},{},{:.2},{},{},{},{:.4},{:.2},{},{},{},{:.4},{:.3}",
+            r.cell,
+            r.scenario,
+            r.map,
+            r.index,
+            e.episode,
+            e.outcome,
+            e.duration_s,
+            e.time_to_goal_s.map_or(String::new(), |t| format!("{t:.2}")),
+            e.deadlocks,
+            e.deadlocks_recovered,
+            e.barn_score,
+            e.distance_m,
+            e.triggers,
+            e.advice,
+            e.fallbacks,
+            e.epsilon,
+            e.episode_return
+        );
+    }
+    s.replace("Static", "static").replace("Dynamic", "dynamic")
+}
+
+fn markdown(
+    a: &ExperimentArgs,
+    cells: &BTreeMap<String, Cell>,
+    cmp: &[Comparison],
+    curve: &Curves,
+    wall_s: f64,
+) -> String {
     let mut md = String::new();
-    let maps: Vec<String> = a.maps.iter().map(|m| m.display().to_string()).collect();
+    let names = |m: &[PathBuf]| m.iter().map(|p| stem(p)).collect::<Vec<_>>().join(", ");
     let _ = writeln!(
         md,
-        "Simulated: {} measured episodes per method, scenario and map; maps {}; Q-tables trained {} episodes; seed {}.\n",
+        "Training/tuning maps: {}. Measured maps: {}. {} measured episodes per map and cell ({} per cell); \
+         Q-tables trained {} episodes over the training maps; {} advised episodes per training map fill each \
+         advised cell's store; seed {}.\n",
+        names(&a.train_maps),
+        names(&a.maps),
         a.episodes,
-        maps.join(", "),
+        a.episodes * a.maps.len(),
         a.train_episodes,
+        a.store_episodes,
         a.seed
     );
-    let _ = writeln!(md, "| metric | scenario | method | hybridnav (95 % CI) | paper |");
-    let _ = writeln!(md, "|---|---|---|---|---|");
+    let cols: Vec<Method> = a.methods.clone();
     for scenario in &a.scenarios {
-        for method in &a.methods {
-            let Some(c) = cells.get(&format!("{}/{scenario:?}", method.name()).to_lowercase()) else { continue };
-            let (rec, ttg, col, suc) = paper(*method, *scenario);
-            let s = format!("{scenario:?}").to_lowercase();
-            let m = method.name();
-            let _ = writeln!(md, "| success | {s} | {m} | {} | {:.0}% |", pct(&c.success), suc * 100.0);
-            let _ = writeln!(md, "| collision | {s} | {m} | {} | {:.0}% |", pct(&c.collision), col * 100.0);
-            let _ = writeln!(md, "| timeout | {s} | {m} | {} | – |", pct(&c.timeout));
-            let _ = writeln!(md, "| time to goal, s | {s} | {m} | {} | {ttg:.0} |", secs(&c.time_to_goal_s));
+        let s = format!("{scenario:?}").to_lowercase();
+        let _ = writeln!(md, "### {scenario:?}\n");
+        let header: Vec<&str> = cols.iter().map(|m| m.name()).collect();
+        let _ = writeln!(md, "| metric | {} |", header.join(" | "));
+        let _ = writeln!(md, "|---|{}", "---|".repeat(cols.len()));
+        type Fmt = fn(&Cell, Option<(f64, f64, f64, f64)>) -> String;
+        let metrics: [(&str, Fmt); 6] = [
+            ("successful navigation", |c, p| {
+                format!("{}{}", pct(&c.success), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.3 * 100.0)))
+            }),
+            ("collision rate", |c, p| {
+                format!("{}{}", pct(&c.collision), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.2 * 100.0)))
+            }),
+            ("deadlock recovery", |c, p| {
+                format!(
+                    "{} of {} = {}{}",
+                    c.deadlocks.1,
+                    c.deadlocks.0,
+                    pct(&c.recovery),
+                    p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.0 * 100.0))
+                )
+            }),
+            ("time to goal, s", |c, p| {
+                format!("{}{}", secs(&c.time_to_goal_s), p.map_or(String::new(), |p| format!(" (paper {:.0})", p.1)))
+            }),
+            ("timeout", |c, _| pct(&c.timeout)),
+            ("advice model / fallback / provisional; model p50 / p99", |c, _| {
+                if c.advice == (0, 0, 0) {
+                    "–".into()
+                } else {
+                    format!(
+                        "{} / {} / {}; {} / {} ms",
+                        c.advice.0,
+                        c.advice.1,
+                        c.advice.2,
+                        c.model_latency_us.0 / 1000,
+                        c.model_latency_us.1 / 1000
+                    )
+                }
+            }),
+        ];
+        for (name, f) in metrics {
+            let vals: Vec<String> = cols
+                .iter()
+                .map(|m| cells.get(&format!("{}/{s}", m.name())).map_or("–".into(), |c| f(c, paper(*m, *scenario))))
+                .collect();
+            let _ = writeln!(md, "| {name} | {} |", vals.join(" | "));
+        }
+        md.push('\n');
+    }
+    let _ = writeln!(md, "### Paired differences (same map, same episode; bootstrap 95 % interval, points)\n");
+    let _ = writeln!(md, "| cell − reference | scenario | pairs | Δ success | Δ collision |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for c in cmp {
+        let _ = writeln!(
+            md,
+            "| {} − {} | {:?} | {} | {} | {} |",
+            c.cell,
+            c.against,
+            c.scenario,
+            c.pairs,
+            signed_pct(&c.success),
+            signed_pct(&c.collision)
+        );
+    }
+    let ablations: Vec<(&String, &Cell)> = cells.iter().filter(|(k, _)| k.matches('/').count() == 2).collect();
+    if !ablations.is_empty() {
+        let _ = writeln!(md, "\n### Ablations (Q+LLM with one lever removed)\n");
+        let _ = writeln!(md, "| cell | episodes | success | collision | model p50 ms |");
+        let _ = writeln!(md, "|---|---|---|---|---|");
+        for (k, c) in ablations {
             let _ = writeln!(
                 md,
-                "| deadlock recovery | {s} | {m} | {} of {} = {} | {:.0}% |",
-                c.deadlocks.1,
-                c.deadlocks.0,
-                pct(&c.recovery),
-                rec * 100.0
+                "| {k} | {} | {} | {} | {} |",
+                c.episodes,
+                pct(&c.success),
+                pct(&c.collision),
+                c.model_latency_us.0 / 1000
             );
-            if method.llm() {
-                let _ = writeln!(
-                    md,
-                    "| advice LLM / fallback; trigger→advice p50 / p99 | {s} | {m} | {} / {}; {} / {} ms | – |",
-                    c.advice.0,
-                    c.advice.1,
-                    c.trigger_to_advice_us.0 / 1000,
-                    c.trigger_to_advice_us.1 / 1000
-                );
-            }
         }
     }
-    let _ = writeln!(md, "\nWall time: {:.0} s.", t0.elapsed().as_secs_f64());
+    if !curve.is_empty() {
+        let _ = writeln!(md, "\n### Learning curve (static, from an empty table)\n");
+        let _ = writeln!(
+            md,
+            "| episodes | {} |",
+            curve.keys().map(|k| format!("{k} success / return")).collect::<Vec<_>>().join(" | ")
+        );
+        let _ = writeln!(md, "|---|{}", "---|".repeat(curve.len()));
+        let n = curve.values().map(Vec::len).max().unwrap_or(0);
+        for i in 0..n {
+            let x = curve.values().find_map(|v| v.get(i)).map_or(0.0, |p| p.0);
+            let vals: Vec<String> = curve
+                .values()
+                .map(|v| v.get(i).map_or("–".into(), |p| format!("{:.0}% / {:.1}", p.1 * 100.0, p.2)))
+                .collect();
+            let _ = writeln!(md, "| {x:.0} | {} |", vals.join(" | "));
+        }
+    }
+    let _ = writeln!(md, "\nWall time: {wall_s:.0} s.");
+    md
+}
+
+fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
+    let mut md = String::new();
+    if cal.is_empty() {
+        return md;
+    }
+    let _ = writeln!(md, "\n### Calibration on training maps (when the model may overrule the rules)\n");
+    let _ = writeln!(
+        md,
+        "| cell | situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept | kept gain |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
+    for (cell, rows) in cal {
+        for c in rows {
+            let th = if c.threshold >= hybridnav_config::MARGIN_NEVER {
+                "never".to_string()
+            } else {
+                format!("{:.2}", c.threshold)
+            };
+            let _ = writeln!(
+                md,
+                "| {cell} | {} | {} | {} | {} | {:+.2} | {th} | {} | {:+.2} |",
+                c.situation, c.decisions, c.overrides, c.overrides_helped, c.mean_gain, c.kept, c.kept_gain
+            );
+        }
+    }
+    md
+}
+
+fn plots(
+    a: &ExperimentArgs,
+    cells: &BTreeMap<String, Cell>,
+    curve: &Curves,
+) -> anyhow::Result<()> {
+    for (metric, file, get) in [
+        ("success", "success.svg", (|c: &Cell| c.success) as fn(&Cell) -> Option<Estimate>),
+        ("collision", "collision.svg", |c: &Cell| c.collision),
+    ] {
+        let groups: Vec<(String, Vec<Bar>)> = a
+            .scenarios
+            .iter()
+            .map(|s| {
+                let s = format!("{s:?}").to_lowercase();
+                let bars = a
+                    .methods
+                    .iter()
+                    .filter_map(|m| {
+                        let e = get(cells.get(&format!("{}/{s}", m.name()))?)?;
+                        Some((m.name().to_string(), e.value, e.ci95))
+                    })
+                    .collect();
+                (s, bars)
+            })
+            .collect();
+        plot::grouped_bars(&a.out.join(file), &format!("{metric} rate, 95 % interval"), metric, &groups)?;
+    }
+    if !curve.is_empty() {
+        let series = |k: usize| -> Vec<(String, Vec<(f64, f64)>)> {
+            curve
+                .iter()
+                .map(|(m, v)| (m.clone(), v.iter().map(|p| (p.0, if k == 1 { p.1 } else { p.2 })).collect()))
+                .collect()
+        };
+        plot::curves(
+            &a.out.join("learning-curve.svg"),
+            "success per block, from an empty table",
+            ("episodes", "success"),
+            &series(1),
+        )?;
+        plot::curves(
+            &a.out.join("learning-curve-return.svg"),
+            "mean return per block",
+            ("episodes", "return"),
+            &series(2),
+        )?;
+    }
+    Ok(())
+}
+
+/// Runs the experiment.
+pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
+    a.apply_quick();
+    if a.maps.is_empty() {
+        bail!("--maps is empty: nothing to measure");
+    }
+    if let Some(m) = a.maps.iter().find(|m| a.train_maps.contains(m)) {
+        bail!("{} is both a training and a measured map: the split must be disjoint", m.display());
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let svc = service_config(a.config.as_deref())?;
+    let mut plan = Plan {
+        a: a.clone(),
+        svc: svc.clone(),
+        rows: Vec::new(),
+        reports: BTreeMap::new(),
+        calibrations: BTreeMap::new(),
+        t0: Instant::now(),
+    };
+    for scenario in &a.scenarios {
+        let trained = if a.methods.iter().any(|m| !m.dqn()) || !a.ablations.is_empty() {
+            plan.train_table(*scenario)?
+        } else {
+            None
+        };
+        for v in variants(&a, &svc) {
+            plan.run_variant(&v, *scenario, &trained)?;
+        }
+        for ab in &a.ablations {
+            let v = plan.ablation(*ab, *scenario);
+            plan.run_variant(&v, *scenario, &trained)?;
+        }
+    }
+    let curve = plan.learning_curve()?;
+    let mut cells: BTreeMap<String, Cell> = BTreeMap::new();
+    let keys: Vec<String> = plan.reports.keys().cloned().collect();
+    for k in keys {
+        let (name, scen) = k.rsplit_once('/').unwrap_or((k.as_str(), ""));
+        let rows: Vec<&Row> =
+            plan.rows.iter().filter(|r| r.cell == name && format!("{:?}", r.scenario).to_lowercase() == scen).collect();
+        let reps: Vec<&SimReport> = plan.reports[&k].iter().collect();
+        cells.insert(k.clone(), aggregate(&rows, &reps));
+    }
+    let cmp = comparisons(&plan);
+    let wall_s = plan.t0.elapsed().as_secs_f64();
+    write_json(
+        &a.out.join("results.json"),
+        &serde_json::json!({
+            "train_maps": a.train_maps, "measured_maps": a.maps, "seed": a.seed,
+            "episodes_per_map": a.episodes, "train_episodes": a.train_episodes, "store_episodes": a.store_episodes,
+            "model": svc.llm.model, "cells": cells, "comparisons": cmp, "learning_curve": curve,
+            "calibration": plan.calibrations,
+            "wall_time_s": wall_s,
+            "runs": plan.reports,
+        }),
+    )?;
+    write_jsonl(&a.out.join("episodes.jsonl"), &plan.rows)?;
+    std::fs::write(a.out.join("results.csv"), csv(&plan.rows)).context("cannot write results.csv")?;
+    plots(&a, &cells, &curve)?;
+    let mut md = markdown(&a, &cells, &cmp, &curve, wall_s);
+    md.push_str(&calibration_md(&plan.calibrations));
     std::fs::write(a.out.join("results.md"), &md).context("cannot write results.md")?;
     println!("{md}");
     Ok(())

@@ -23,7 +23,9 @@
 use crate::decisions::Decisions;
 use crate::latency::Latencies;
 use anyhow::Context;
+use hybridnav_bus::{Subscriber, topic};
 use hybridnav_capture::{CaptureWriter, Direction};
+use hybridnav_config::{FeedbackConfig, Labels};
 use hybridnav_harness::Link;
 use hybridnav_protocol::{AdviceSource, Decoder, Message};
 use std::collections::{HashMap, VecDeque};
@@ -118,18 +120,30 @@ pub struct McuLink {
     advice_rounds: HashMap<u32, (u32, u8)>,
     window: Duration,
     max_rounds: u8,
+    labels: Labels,
     realtime: bool,
     garbage: Option<(oorandom::Rand32, f64, f64)>,
     /// Counters.
     pub stats: LinkStats,
     /// What became of every trigger.
     pub decisions: Decisions,
+    /// The services' advice topic, for what frames do not carry (the model's
+    /// margin, the fallback's reason); absent on a foreign port.
+    advice_bus: Option<(hybridnav_bus::Bus, Subscriber<topic::Advice>)>,
 }
 
 impl McuLink {
-    /// A link over `link`. `max_rounds` is the evaluator's correction limit;
-    /// `garbage_per_s` injects that many random bytes per simulated second.
-    pub fn new(link: Link, window: Duration, max_rounds: u8, realtime: bool, garbage_per_s: f64, seed: u64) -> Self {
+    /// A link over `link`. `feedback` is the evaluator's (its correction limit
+    /// and labels decide which frames a correction answers); `garbage_per_s`
+    /// injects that many random bytes per simulated second.
+    pub fn new(
+        link: Link,
+        window: Duration,
+        feedback: &FeedbackConfig,
+        realtime: bool,
+        garbage_per_s: f64,
+        seed: u64,
+    ) -> Self {
         let garbage = (garbage_per_s > 0.0).then(|| (oorandom::Rand32::new(seed ^ 0x9a7b), garbage_per_s / 100.0, 0.0));
         McuLink {
             link,
@@ -138,11 +152,13 @@ impl McuLink {
             due: VecDeque::new(),
             advice_rounds: HashMap::new(),
             window,
-            max_rounds,
+            max_rounds: feedback.max_correction_rounds,
+            labels: feedback.labels,
             realtime,
             garbage,
             stats: LinkStats::default(),
             decisions: Decisions::default(),
+            advice_bus: None,
         }
     }
 
@@ -167,7 +183,23 @@ impl McuLink {
                     self.decisions.horizon(&h);
                     let good = hybridnav_firmware::horizon::label(&h, &Default::default());
                     if let Some((trigger, round)) = self.advice_rounds.get(&h.advice_id).copied()
+                        && self.labels == Labels::Horizon
                         && hybridnav_advice::wants_correction(h.situation, good)
+                        && round < self.max_rounds
+                    {
+                        self.pending.push(Pending {
+                            trigger_id: trigger,
+                            round: round + 1,
+                            sim_us,
+                            wall: Instant::now(),
+                            awaiting_final: false,
+                        });
+                    }
+                }
+                Some(Message::Outcome(o)) if self.labels == Labels::Reward => {
+                    let effective = o.reward_after > o.reward_before && !o.refused;
+                    if let Some((trigger, round)) = self.advice_rounds.get(&o.advice_id).copied()
+                        && !effective
                         && round < self.max_rounds
                     {
                         self.pending.push(Pending {
@@ -202,8 +234,21 @@ impl McuLink {
         Ok(out)
     }
 
+    /// Follows the services' advice topic on `bus` (margins and reasons into
+    /// the decision records).
+    pub fn follow_advice(&mut self, bus: &hybridnav_config::BusConfig) -> anyhow::Result<()> {
+        let b = hybridnav_bus::Bus::open("loadgen-advice", bus).context("advice probe")?;
+        let sub = b.subscriber().context("advice probe")?;
+        self.advice_bus = Some((b, sub));
+        Ok(())
+    }
+
     /// Takes in what the services sent back. `sim_us` is the current simulated time.
     pub fn poll(&mut self, sim_us: u64, lat: &mut Latencies) {
+        if let Some((_, sub)) = &self.advice_bus {
+            let decisions = &mut self.decisions;
+            let _ = sub.drain(|_, a| decisions.bus_advice(a));
+        }
         while let Some((at, frame)) = self.link.try_recv() {
             let advice: Vec<_> = self
                 .rx

@@ -10,6 +10,7 @@
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
 
+mod calibrate;
 mod decisions;
 mod demo;
 mod experiment;
@@ -19,6 +20,7 @@ mod oracle;
 mod plot;
 mod replay;
 mod sim;
+mod train_dqn;
 
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
@@ -44,6 +46,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// The paper's experiment: four methods, two scenarios, several maps, with CIs.
     Experiment(experiment::ExperimentArgs),
+    /// Train the firmware's DQN in the simulator and write its blob.
+    TrainDqn(train_dqn::TrainDqnArgs),
 }
 
 /// Parses `X,Y,THETA`.
@@ -260,6 +264,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
         oracle: a
             .oracle
             .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
+        controller: hybridnav_firmware::ControllerConfig::default(),
     };
     if (a.oracle || a.decisions.is_some()) && !a.method.llm() {
         bail!("--oracle and --decisions follow triggers, which only the -llm methods send");
@@ -346,5 +351,6 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Demo(a) => demo::run(a),
         Command::Experiment(a) => experiment::run(a),
+        Command::TrainDqn(a) => train_dqn::run(a),
     }
 }

@@ -229,3 +229,147 @@ pub fn latency_histogram(path: &Path, h: &Histogram<u64>, title: &str) -> anyhow
         _ => bail!("plot file {} must end in .svg or .png", path.display()),
     }
 }
+
+/// A bar of a grouped bar chart: its series, value, and 95 % interval.
+pub type Bar = (String, f64, Option<(f64, f64)>);
+
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+fn err(e: impl std::fmt::Debug) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+fn draw_bars<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    y_desc: &str,
+    groups: &[(String, Vec<Bar>)],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let per = groups.iter().map(|(_, b)| b.len()).max().unwrap_or(1).max(1);
+    let n = groups.len().max(1);
+    let top = groups
+        .iter()
+        .flat_map(|(_, b)| b.iter().map(|(_, v, ci)| ci.map_or(*v, |c| c.1).max(*v)))
+        .fold(0.0f64, f64::max)
+        .max(1e-9)
+        * 1.1;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..n as f64, 0.0..top)
+        .map_err(err)?;
+    let names: Vec<String> = groups.iter().map(|(g, _)| g.clone()).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n)
+        .x_label_formatter(&|x| names.get(x.floor() as usize).cloned().unwrap_or_default())
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    let w = 0.8 / per as f64;
+    let mut legend: Vec<String> = Vec::new();
+    for (gi, (_, bars)) in groups.iter().enumerate() {
+        for (bi, (series, v, ci)) in bars.iter().enumerate() {
+            let x0 = gi as f64 + 0.1 + bi as f64 * w;
+            let color = PALETTE[bi % PALETTE.len()];
+            let s =
+                chart.draw_series([Rectangle::new([(x0, 0.0), (x0 + w * 0.9, *v)], color.filled())]).map_err(err)?;
+            if !legend.contains(series) {
+                legend.push(series.clone());
+                s.label(series.clone())
+                    .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
+            }
+            if let Some((lo, hi)) = ci {
+                let xm = x0 + w * 0.45;
+                chart.draw_series([PathElement::new([(xm, *lo), (xm, *hi)], BLACK.stroke_width(1))]).map_err(err)?;
+            }
+        }
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// A grouped bar chart (e.g. success per method, grouped by scenario) with
+/// 95 % interval whiskers.
+pub fn grouped_bars(path: &Path, title: &str, y_desc: &str, groups: &[(String, Vec<Bar>)]) -> anyhow::Result<()> {
+    ensure_font()?;
+    let dims = (720, 400);
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("svg") => draw_bars(SVGBackend::new(path, dims).into_drawing_area(), title, y_desc, groups),
+        Some("png") => draw_bars(BitMapBackend::new(path, dims).into_drawing_area(), title, y_desc, groups),
+        _ => bail!("plot file {} must end in .svg or .png", path.display()),
+    }
+}
+
+fn draw_curves<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    axes: (&str, &str),
+    series: &[(String, Vec<(f64, f64)>)],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let pts = series.iter().flat_map(|(_, p)| p.iter());
+    let (x0, x1, y0, y1) = pts.fold((f64::MAX, f64::MIN, f64::MAX, f64::MIN), |(a, b, c, d), (x, y)| {
+        (a.min(*x), b.max(*x), c.min(*y), d.max(*y))
+    });
+    if x0 > x1 {
+        bail!("nothing to plot for {title}");
+    }
+    let pad = ((y1 - y0) * 0.1).max(1e-3);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+        .map_err(err)?;
+    chart.configure_mesh().x_desc(axes.0).y_desc(axes.1).draw().map_err(err)?;
+    for (i, (name, p)) in series.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        chart
+            .draw_series(LineSeries::new(p.iter().copied(), color.stroke_width(2)))
+            .map_err(err)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 15, y)], color.stroke_width(2)));
+        chart.draw_series(p.iter().map(|(x, y)| Circle::new((*x, *y), 3, color.filled()))).map_err(err)?;
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Line charts of (x, y) series, e.g. success per block of episodes.
+pub fn curves(
+    path: &Path,
+    title: &str,
+    axes: (&str, &str),
+    series: &[(String, Vec<(f64, f64)>)],
+) -> anyhow::Result<()> {
+    ensure_font()?;
+    let dims = (640, 380);
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("svg") => draw_curves(SVGBackend::new(path, dims).into_drawing_area(), title, axes, series),
+        Some("png") => draw_curves(BitMapBackend::new(path, dims).into_drawing_area(), title, axes, series),
+        _ => bail!("plot file {} must end in .svg or .png", path.display()),
+    }
+}

@@ -41,21 +41,31 @@ pub enum Method {
     Q,
     /// Q-learning with the LLM services.
     QLlm,
-    /// The pre-trained DQN alone.
+    /// The DQN alone.
     Dqn,
     /// The DQN with the LLM services.
     DqnLlm,
+    /// Q-learning with the services, the rule-based advisor answering
+    /// everything (`llm.fallback_only`): the hybrid loop without the model.
+    QRules,
+    /// The DQN with the rule-based advisor answering everything.
+    DqnRules,
 }
 
 impl Method {
-    /// Whether the services take part.
+    /// Whether the services take part (the model's, or the rules' alone).
     pub fn llm(self) -> bool {
-        matches!(self, Method::QLlm | Method::DqnLlm)
+        matches!(self, Method::QLlm | Method::DqnLlm | Method::QRules | Method::DqnRules)
+    }
+
+    /// Whether the rule-based advisor answers everything.
+    pub fn rules_only(self) -> bool {
+        matches!(self, Method::QRules | Method::DqnRules)
     }
 
     /// Whether the policy is the DQN.
     pub fn dqn(self) -> bool {
-        matches!(self, Method::Dqn | Method::DqnLlm)
+        matches!(self, Method::Dqn | Method::DqnLlm | Method::DqnRules)
     }
 
     /// The name used on the command line and in reports.
@@ -65,6 +75,8 @@ impl Method {
             Method::QLlm => "q-llm",
             Method::Dqn => "dqn",
             Method::DqnLlm => "dqn-llm",
+            Method::QRules => "q-rules",
+            Method::DqnRules => "dqn-rules",
         }
     }
 }
@@ -124,6 +136,8 @@ pub struct SimOptions {
     pub trace_every: usize,
     /// Label every trigger with the oracle's counterfactual rollouts.
     pub oracle: Option<OracleOptions>,
+    /// The virtual MCU's configuration (`decision.enabled` is set by the method).
+    pub controller: ControllerConfig,
 }
 
 impl SimOptions {
@@ -152,6 +166,7 @@ impl SimOptions {
             progress: false,
             trace_every: 10,
             oracle: None,
+            controller: ControllerConfig::default(),
         }
     }
 }
@@ -183,6 +198,9 @@ pub struct EpisodeRecord {
     pub fallbacks: u64,
     /// ε at the end.
     pub epsilon: f32,
+    /// The episode's return (sum of the controller's rewards).
+    #[serde(rename = "return")]
+    pub episode_return: f32,
 }
 
 /// What a run produced, beyond the report numbers: what the plots draw.
@@ -318,16 +336,21 @@ struct Services {
 
 fn start_services(o: &SimOptions) -> anyhow::Result<Services> {
     let window = Duration::from_millis(o.service_config.prompt.deadline_ms + 700);
-    let rounds = o.service_config.feedback.max_correction_rounds;
     let (link, started) = match &o.port {
         Some(path) => (Link::open_port(path, o.service_config.serial.baud).context("serial link")?, None),
         None => {
-            let opts = ServiceOptions::new(o.service_config.clone(), &o.work_dir, "loadgen");
+            let mut cfg = o.service_config.clone();
+            cfg.llm.fallback_only |= o.method.rules_only();
+            let opts = ServiceOptions::new(cfg, &o.work_dir, "loadgen");
             let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(120), true)?;
             (Link::open(&pty)?, Some((set, pty)))
         }
     };
-    Ok(Services { link: McuLink::new(link, window, rounds, o.realtime, o.inject_garbage, o.seed), _started: started })
+    let mut link = McuLink::new(link, window, &o.service_config.feedback, o.realtime, o.inject_garbage, o.seed);
+    if let Some((set, _)) = &started {
+        link.follow_advice(&set.config.bus)?;
+    }
+    Ok(Services { link, _started: started })
 }
 
 /// A finished run.
@@ -373,7 +396,7 @@ fn controller_of(
     policy: PolicyKind<'static>,
     setup: &mut BTreeMap<&'static str, serde_json::Value>,
 ) -> anyhow::Result<Controller<'static>> {
-    let mut ccfg = ControllerConfig::default();
+    let mut ccfg = o.controller;
     ccfg.decision.enabled = o.method.llm();
     let mut ctl = Controller::new(ccfg, policy, o.seed);
     if let (false, Some(p)) = (o.method.dqn(), &o.q_table) {
@@ -543,6 +566,7 @@ impl Rig<'_> {
             advice: after.advice - before.advice,
             fallbacks: after.fallback - before.fallback,
             epsilon: self.ctl.epsilon(),
+            episode_return: self.ctl.last_episode_return(),
         });
         self.g.traces.paths.push((outcome_name(outcome), path));
         if self.o.scenario == ScenarioArg::Dynamic && self.g.traces.movers.is_empty() {

@@ -491,6 +491,28 @@ pub fn mean_interval(xs: &[f64]) -> Option<Estimate> {
     Some(Estimate { value: mean, n, ci95 })
 }
 
+/// The mean of paired differences `diffs` (e.g. method − base, one value per
+/// shared world) with a percentile-bootstrap 95 % interval: `resamples`
+/// resamplings of the pairs with replacement, seeded (the same inputs give the
+/// same interval). `None` if `diffs` is empty; no interval for a single pair.
+pub fn paired_bootstrap(diffs: &[f64], resamples: usize, seed: u64) -> Option<Estimate> {
+    let n = diffs.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = diffs.iter().sum::<f64>() / n as f64;
+    if n < 2 || resamples < 40 {
+        return Some(Estimate { value: mean, n, ci95: None });
+    }
+    let mut rng = oorandom::Rand64::new(u128::from(seed));
+    let mut means: Vec<f64> = (0..resamples)
+        .map(|_| (0..n).map(|_| diffs[rng.rand_range(0..n as u64) as usize]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
+    Some(Estimate { value: mean, n, ci95: Some((at(0.025), at(0.975))) })
+}
+
 /// Aggregates of a set of episodes (see the module docs for the intervals).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Summary {

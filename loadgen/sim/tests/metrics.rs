@@ -319,3 +319,29 @@ fn summary_aggregates() {
     let none = Summary::from_episodes(&[]);
     assert_eq!((none.success, none.time_to_goal_s, none.recovery), (None, None, None));
 }
+
+#[test]
+fn the_paired_bootstrap_brackets_the_mean_difference_and_is_reproducible() {
+    use hybridnav_sim::metrics::paired_bootstrap;
+    // 50 pairs: the method wins 15 worlds the base lost, loses 5 it won.
+    let diffs: Vec<f64> = (0..50)
+        .map(|i| {
+            if i < 15 {
+                1.0
+            } else if i < 20 {
+                -1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let e = paired_bootstrap(&diffs, 10_000, 7).unwrap();
+    assert!((e.value - 0.2).abs() < 1e-12);
+    let (lo, hi) = e.ci95.unwrap();
+    assert!(lo > 0.0 && lo < 0.2 && hi > 0.2 && hi < 0.45, "({lo}, {hi})");
+    assert_eq!(paired_bootstrap(&diffs, 10_000, 7), Some(e), "seeded");
+    // No difference at all: a degenerate interval at 0.
+    assert_eq!(paired_bootstrap(&[0.0; 10], 1000, 1).unwrap().ci95, Some((0.0, 0.0)));
+    assert!(paired_bootstrap(&[], 1000, 1).is_none());
+    assert_eq!(paired_bootstrap(&[1.0], 1000, 1).unwrap().ci95, None);
+}

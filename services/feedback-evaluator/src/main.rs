@@ -27,7 +27,7 @@ use hybridnav_bus::{
     Bus, BusAdvice, BusCorrection, BusDependence, BusHorizon, BusOutcome, BusTelemetry, BusTrigger, Publisher,
     Subscriber, now_ns, topic,
 };
-use hybridnav_config::Config;
+use hybridnav_config::{Config, Labels};
 use hybridnav_firmware::horizon::{LabelRules, label};
 use hybridnav_protocol::{AdviceSource, Horizon, Outcome, TelemetryFlags};
 use hybridnav_rag::{RagError, Store, StoreOptions};
@@ -173,16 +173,44 @@ impl Evaluator {
             return;
         };
         self.totals.measured += 1;
-        if o.reward_after > o.reward_before && !o.refused {
+        let effective = o.reward_after > o.reward_before && !o.refused;
+        if effective {
             self.totals.effective += 1;
         }
         self.persist(&mut p, Some(&o), None);
         debug!(advice = o.advice_id, before = o.reward_before, after = o.reward_after, refused = o.refused, "outcome");
+        if self.cfg.feedback.labels == Labels::Reward {
+            // The ablation: the reward comparison is the label, every ineffective advice is corrected.
+            if !effective {
+                self.correct(&p, b);
+            }
+            return;
+        }
         // The label comes with the horizon.
         self.pending.insert(o.advice_id, p);
     }
 
+    /// Asks for a correction of `p`, measured by `o`, if rounds remain.
+    fn correct(&mut self, p: &Pending, o: &BusOutcome) {
+        if p.advice.round >= self.cfg.feedback.max_correction_rounds {
+            return;
+        }
+        let Some((trigger, _)) = self.triggers.get(&o.trigger_id) else {
+            self.totals.no_trigger += 1;
+            return;
+        };
+        let c =
+            BusCorrection { trigger: *trigger, advice: p.advice, outcome: *o, round: p.advice.round + 1, _pad: [0; 7] };
+        match self.corrections.publish(&c, 0) {
+            Ok(_) => self.totals.corrections += 1,
+            Err(e) => warn!(error = %e, "correction request not published"),
+        }
+    }
+
     fn on_horizon(&mut self, b: &BusHorizon) {
+        if self.cfg.feedback.labels == Labels::Reward {
+            return;
+        }
         let h = match Horizon::try_from(b) {
             Ok(h) => h,
             Err(_) => {
@@ -216,15 +244,9 @@ impl Evaluator {
         self.totals.good += u64::from(good);
         self.persist(&mut p, None, Some((&h, good)));
         debug!(advice = h.advice_id, trigger = h.trigger_id, good, progress_mm = h.progress_mm, "horizon");
-        if !hybridnav_advice::wants_correction(h.situation, good)
-            || p.advice.round >= self.cfg.feedback.max_correction_rounds
-        {
+        if !hybridnav_advice::wants_correction(h.situation, good) {
             return;
         }
-        let Some((trigger, _)) = self.triggers.get(&h.trigger_id) else {
-            self.totals.no_trigger += 1;
-            return;
-        };
         let o = BusOutcome {
             t_us: 0,
             advice_id: h.advice_id,
@@ -235,12 +257,7 @@ impl Evaluator {
             refused: 0,
             _pad: 0,
         };
-        let c =
-            BusCorrection { trigger: *trigger, advice: p.advice, outcome: o, round: p.advice.round + 1, _pad: [0; 7] };
-        match self.corrections.publish(&c, 0) {
-            Ok(_) => self.totals.corrections += 1,
-            Err(e) => warn!(error = %e, "correction request not published"),
-        }
+        self.correct(&p, &o);
     }
 
     fn on_telemetry(&mut self, t: &BusTelemetry) {

@@ -173,6 +173,10 @@ pub fn decide(
     let Some(engine) = engine else {
         return Some(fallback_decision(&t, round, advice_id, FallbackReason::NoModel));
     };
+    if cfg.margin_for(t.situation()).is_some_and(|m| m >= hybridnav_config::MARGIN_NEVER) {
+        // Calibrated: the model never beat the rules here.
+        return Some(fallback_decision(&t, round, advice_id, FallbackReason::Margin));
+    }
     let source = if round == 0 { AdviceSource::Llm } else { AdviceSource::Correction };
     // Corrections generate: their grammar excludes the answer that failed.
     if cfg.choice == Choice::Score

@@ -15,7 +15,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use hybridnav_advice::{Example, Grammar, correction_prompt, grammar, parse, prompt};
+use hybridnav_advice::{Example, Grammar, correction_prompt_with, grammar, parse, prompt_with};
 use hybridnav_bus::{
     Bus, BusCorrection, BusMcuStatus, BusTrigger, PromptHeader, PromptPublisher, Stamp, Subscriber, now_ns, topic,
 };
@@ -144,7 +144,7 @@ impl Builder {
         };
         let origin = if stamp.origin_ns == 0 { now_ns() } else { stamp.origin_ns };
         let examples = self.examples(&t);
-        let p = prompt(&t, &examples);
+        let p = prompt_with(&t, &examples, self.cfg.prompt.facts);
         let g = grammar(&t, None);
         self.publish(bt, 0, &p, &g, origin);
         debug!(id = t.id, situation = t.situation().name(), examples = examples.len(), "prompt published");
@@ -170,7 +170,7 @@ impl Builder {
         let exclude = parse(&t, previous).ok().and_then(|a| a.first_action());
         let outcome = Outcome::from(&c.outcome);
         let examples = self.examples(&t);
-        let p = correction_prompt(&t, previous, &outcome, &examples);
+        let p = correction_prompt_with(&t, previous, &outcome, &examples, self.cfg.prompt.facts);
         let g = grammar(&t, exclude);
         self.publish(&c.trigger, c.round, &p, &g, now_ns());
         debug!(id = t.id, round = c.round, "correction prompt published");

@@ -29,7 +29,9 @@ pub use answer::{Answer, AnswerError, Change, parse, to_advice};
 pub use candidates::candidates;
 pub use fallback::fallback;
 pub use grammar::{Grammar, grammar, is_complete};
-pub use prompt::{Example, Prompt, SYSTEM_PROMPT, correction_prompt, prefixes, prompt};
+pub use prompt::{
+    Example, Prompt, SYSTEM_PROMPT, correction_prompt, correction_prompt_with, prefixes, prompt, prompt_with,
+};
 
 use hybridnav_firmware::advice::shield_allows;
 use hybridnav_firmware::config::BandThresholds;

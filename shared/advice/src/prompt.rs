@@ -237,19 +237,31 @@ fn variables(t: &Trigger) -> String {
     s
 }
 
-/// The prompt of a trigger, with retrieved examples.
+/// The prompt of a trigger, with retrieved examples and the facts.
 pub fn prompt(t: &Trigger, ex: &[Example]) -> Prompt {
+    prompt_with(t, ex, true)
+}
+
+/// The prompt of a trigger; `facts: false` leaves the facts out (`prompt.facts`).
+pub fn prompt_with(t: &Trigger, ex: &[Example], facts: bool) -> Prompt {
     let prefix = instruction(t.situation(), t.policy).to_string();
     let mut tail = String::new();
     examples(&mut tail, ex);
     tail.push_str("Now:\n");
     tail.push_str(&variables(t));
-    tail.push_str(&fact_lines(t));
+    if facts {
+        tail.push_str(&fact_lines(t));
+    }
     Prompt { prefix, tail }
 }
 
-/// The correction prompt after an advice did not raise the reward.
+/// The correction prompt after an advice did not work.
 pub fn correction_prompt(t: &Trigger, previous_answer: &str, o: &Outcome, ex: &[Example]) -> Prompt {
+    correction_prompt_with(t, previous_answer, o, ex, true)
+}
+
+/// The correction prompt; `facts: false` leaves the facts out.
+pub fn correction_prompt_with(t: &Trigger, previous_answer: &str, o: &Outcome, ex: &[Example], facts: bool) -> Prompt {
     let prefix = format!("{}{CORRECTION}", instruction(t.situation(), t.policy));
     let mut tail = String::new();
     examples(&mut tail, ex);
@@ -257,7 +269,9 @@ pub fn correction_prompt(t: &Trigger, previous_answer: &str, o: &Outcome, ex: &[
     let _ = writeln!(tail, "Previous advice: {previous_answer}{refused}; reward after it {:.3}.", o.reward_after);
     tail.push_str("Now:\n");
     tail.push_str(&variables(t));
-    tail.push_str(&fact_lines(t));
+    if facts {
+        tail.push_str(&fact_lines(t));
+    }
     Prompt { prefix, tail }
 }
 

@@ -97,11 +97,15 @@ pub struct PromptConfig {
     /// Past situations retrieved as few-shot context. Default 2: each adds about
     /// 30 tokens to the prompt, ~0.1 s with SmolLM2 on two Pi/x86 cores.
     pub retrieval_k: usize,
+    /// State the rule-based advisor's facts (the more open side, the allowed
+    /// actions, the reward trend, …) in every prompt. Default true; false is
+    /// the experiment's ablation (the grammar's and the validation's limits stay).
+    pub facts: bool,
 }
 
 impl Default for PromptConfig {
     fn default() -> Self {
-        Self { deadline_ms: 800, retrieval_k: 2 }
+        Self { deadline_ms: 800, retrieval_k: 2, facts: true }
     }
 }
 
@@ -170,6 +174,10 @@ pub struct LlmConfig {
     pub min_margin: std::collections::BTreeMap<String, f32>,
 }
 
+/// An `llm.min_margin` at or above this means "never the model" for that
+/// situation: the rules answer at once, the model does not run.
+pub const MARGIN_NEVER: f32 = 1e6;
+
 /// How the model answers (`llm.choice`).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
@@ -222,11 +230,28 @@ pub struct FeedbackConfig {
     pub report_every_s: u64,
     /// An advice without an Outcome after this long is given up on, ms. Default 10 000.
     pub outcome_timeout_ms: u64,
+    /// What says whether an advice worked: `horizon` (what followed its
+    /// trigger, labelled per situation; corrections only for condemned
+    /// parameter advice) or `reward` (the mean reward after it exceeds the mean
+    /// before; every ineffective advice corrected — the behaviour before
+    /// horizons, kept for the experiment's ablation). Default `horizon`.
+    pub labels: Labels,
+}
+
+/// How advice is judged (`feedback.labels`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Labels {
+    /// The horizon's label.
+    #[default]
+    Horizon,
+    /// Mean reward after > before.
+    Reward,
 }
 
 impl Default for FeedbackConfig {
     fn default() -> Self {
-        Self { max_correction_rounds: 1, report_every_s: 10, outcome_timeout_ms: 10_000 }
+        Self { max_correction_rounds: 1, report_every_s: 10, outcome_timeout_ms: 10_000, labels: Labels::Horizon }
     }
 }
 

@@ -41,7 +41,8 @@
 //! sees, so what worked comes first.
 //!
 //! `features` is [`FEATURE_DIM`] little-endian f32; `situation`, `policy`,
-//! `source` are the protocol's enum indices.
+//! `source` are the protocol's enum indices (`source` 4: an imported labelled
+//! example, [`Store::import_labelled`]).
 
 pub mod features;
 
@@ -160,6 +161,10 @@ pub struct Store {
 }
 
 const SCHEMA_VERSION: i64 = 2;
+
+/// `advice.source` of an imported labelled example (beyond the protocol's
+/// `AdviceSource` indices 0–3).
+const SOURCE_ORACLE: u8 = 4;
 
 /// Version 1 → 2: the horizon labels.
 const MIGRATE_2: &str = "
@@ -374,6 +379,54 @@ impl Store {
         Ok(ids.len())
     }
 
+    /// Records labelled examples — a trigger, the answer that worked best for it
+    /// (e.g. the simulator oracle's on training maps), and whether it is good —
+    /// in one transaction; they are retrieved like the robot's own experience,
+    /// with source `oracle`. Returns how many were stored.
+    pub fn import_labelled(&mut self, rows: &[(Trigger, String, bool)], now_ms: i64) -> Result<usize, RagError> {
+        let tx = self.conn.transaction()?;
+        let mut ids = Vec::with_capacity(rows.len());
+        {
+            let mut sit = tx.prepare(
+                "INSERT INTO situations (created_ms, boot_id, trigger_id, situation, policy, state, features, summary)
+                 VALUES (?1, 0, ?2, ?3, ?4, ?5, ?6, ?7)",
+            )?;
+            let mut adv = tx.prepare(
+                "INSERT INTO advice (situation_id, advice_id, trigger_id, round, source, answer, created_ms)
+                 VALUES (?1, 0, ?2, 0, ?3, ?4, ?5)",
+            )?;
+            let mut hz = tx.prepare(
+                "INSERT INTO horizons (advice_row, good, score, end_kind, progress_mm, min_distance_mm, created_ms)
+                 VALUES (?1, ?2, 0, 0, 0, 0, ?3)",
+            )?;
+            for (t, answer, good) in rows {
+                let f = features(t);
+                sit.execute(params![
+                    now_ms,
+                    t.id,
+                    t.situation() as u8,
+                    t.policy as u8,
+                    t.state,
+                    features_blob(&f),
+                    summary(t)
+                ])?;
+                let id = tx.last_insert_rowid();
+                adv.execute(params![id, t.id, SOURCE_ORACLE, answer, now_ms])?;
+                hz.execute(params![tx.last_insert_rowid(), good, now_ms])?;
+                ids.push((id, key(t.situation(), t.policy), f));
+            }
+        }
+        tx.commit()?;
+        self.rows += ids.len() as u64;
+        if self.opts.index {
+            for (id, k, f) in &ids {
+                self.index.entry(*k).or_default().push((*id, *f));
+            }
+        }
+        self.enforce_retention()?;
+        Ok(ids.len())
+    }
+
     fn enforce_retention(&mut self) -> Result<(), RagError> {
         let max = self.opts.max_situations;
         if self.rows <= max + max / 100 {
@@ -512,6 +565,7 @@ impl Store {
                     0 => "llm",
                     2 => "correction",
                     3 => "rules",
+                    SOURCE_ORACLE => "oracle",
                     _ => "fallback",
                 }
                 .to_string();

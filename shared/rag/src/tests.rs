@@ -238,3 +238,25 @@ fn an_import_is_retrievable_and_bounded() {
     assert_eq!(got.len(), 2);
     assert!(got.iter().all(|r| r.answer != "a0"), "the oldest went with retention");
 }
+
+#[test]
+fn labelled_examples_are_retrieved_as_verified_with_their_source() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open(&dir, 1000);
+    let rows = vec![
+        (high_risk(1, [50, 2000, 300]), r#"{"action":"left"}"#.to_string(), true),
+        (high_risk(2, [50, 300, 2000]), r#"{"action":"stop"}"#.to_string(), false),
+    ];
+    assert_eq!(s.import_labelled(&rows, 0).unwrap(), 2);
+    assert_eq!(s.counts().unwrap().horizons, 2);
+    let got = s.retrieve(&high_risk(3, [50, 1900, 300]), 2).unwrap();
+    assert_eq!(
+        (got[0].answer.as_str(), got[0].effective, got[0].source.as_str()),
+        (r#"{"action":"left"}"#, Some(true), "oracle")
+    );
+    assert_eq!(got[1].effective, Some(false), "the failure comes last");
+    // Reopened, the index is rebuilt from the file.
+    drop(s);
+    let s = open(&dir, 1000);
+    assert_eq!(s.retrieve(&high_risk(3, [50, 1900, 300]), 1).unwrap()[0].source, "oracle");
+}

@@ -1,0 +1,433 @@
+//! # hybridnav-dqn — training the firmware's DQN in the simulator
+//!
+//! Owns the off-board training of the network the MCU runs (paper §3.2):
+//! DQN with experience replay, a target network and double-DQN targets,
+//! ε-greedy exploration, on the simulator's worlds, and the export to the
+//! firmware's versioned, CRC-checked weight blob (flagged *trained*).
+//! Back-propagation and the optimiser are candle's (`candle-core`,
+//! `candle-nn`); nothing of the learning is written by hand.
+//!
+//! ## What the network sees and does
+//!
+//! Exactly what the firmware computes ([`hybridnav_firmware::dqn::dqn_inputs`]):
+//! the three readings after the controller's own sanitising
+//! ([`hybridnav_firmware::controller::sanitise_reading`], a fault reusing the
+//! last good value) over the maximum range, sin/cos of the goal bearing, the
+//! previous action one-hot. One decision per agent step (10 × 10 ms, held),
+//! at full speed, rewarded by the controller's reward function
+//! ([`hybridnav_firmware::reward::step_reward`], summed over the agent step;
+//! ±10 on goal/collision, a timeout is not terminal).
+//!
+//! ## The algorithm
+//!
+//! * Replay buffer of `replay` transitions; updates start after `warmup`.
+//! * One Adam update per agent step on a batch of `batch` uniform samples,
+//!   Huber loss on `Q(s,a) − (r + γ Q_target(s', argmax_a' Q(s',a')))`
+//!   (double DQN), γ = 0.9 as the paper's Q-learning.
+//! * The target network is a copy of the online one every `target_every` updates.
+//! * ε falls linearly from `epsilon_start` to `epsilon_end` over the first
+//!   `epsilon_decay_share` of the episodes.
+//! * The actor uses the firmware's own [`hybridnav_firmware::Mlp`] on a blob
+//!   exported from the online network every `actor_sync` updates, so what is
+//!   trained is exactly what the MCU will run.
+//! * Episodes cycle over the given worlds (maps × scenarios); every random
+//!   choice comes from seeded streams, and weights are initialised from the
+//!   seed, so a run is reproducible on one machine (see the training docs for
+//!   the measured tolerance across machines).
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use hybridnav_firmware::config::{ControllerConfig, SensorConfig};
+use hybridnav_firmware::controller::sanitise_reading;
+use hybridnav_firmware::dqn::{DQN_INPUTS, FLAG_TRAINED, Mlp, dqn_inputs, write_blob};
+use hybridnav_firmware::reward::step_reward;
+use hybridnav_firmware::{MotorCommand, Readings};
+use hybridnav_protocol::{Action, N_ACTIONS};
+use hybridnav_sim::World;
+use hybridnav_sim::world::episode_seed;
+use serde::Serialize;
+
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// candle refused an operation.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The network shape cannot be a firmware blob.
+    #[error("network {0:?} cannot be written as a firmware blob (9 inputs, 4 outputs, ≤ 64 wide, ≤ 4 layers)")]
+    Shape(Vec<usize>),
+    /// No world to train in.
+    #[error("no training world")]
+    NoWorld,
+}
+
+/// Training hyper-parameters (defaults: see the crate docs and `loadgen train-dqn --help`).
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainConfig {
+    /// Training episodes.
+    pub episodes: usize,
+    /// Seed of weights, exploration, replay sampling and worlds.
+    pub seed: u64,
+    /// Hidden layer widths.
+    pub hidden: Vec<usize>,
+    /// Discount per agent step.
+    pub gamma: f32,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Batch size.
+    pub batch: usize,
+    /// Replay capacity (transitions).
+    pub replay: usize,
+    /// Transitions before the first update.
+    pub warmup: usize,
+    /// Updates between target-network copies.
+    pub target_every: usize,
+    /// Updates between actor refreshes.
+    pub actor_sync: usize,
+    /// Initial ε.
+    pub epsilon_start: f32,
+    /// Final ε.
+    pub epsilon_end: f32,
+    /// Share of the episodes over which ε falls.
+    pub epsilon_decay_share: f32,
+    /// Episode timeout, simulated seconds.
+    pub timeout_s: f64,
+    /// The blob's name.
+    pub name: String,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 1500,
+            seed: 9,
+            hidden: vec![16, 16],
+            gamma: 0.9,
+            lr: 1e-3,
+            batch: 64,
+            replay: 50_000,
+            warmup: 2_000,
+            target_every: 1_000,
+            actor_sync: 50,
+            epsilon_start: 1.0,
+            epsilon_end: 0.05,
+            epsilon_decay_share: 0.6,
+            timeout_s: 60.0,
+            name: "dqn-trained-v1".into(),
+        }
+    }
+}
+
+/// One training episode, for the learning curve.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct EpisodeLog {
+    /// Episode index.
+    pub episode: usize,
+    /// Index of the world it ran in.
+    pub world: usize,
+    /// `success`, `collision` or `timeout`.
+    pub outcome: &'static str,
+    /// Sum of rewards.
+    #[serde(rename = "return")]
+    pub episode_return: f32,
+    /// Agent steps.
+    pub steps: usize,
+    /// ε during it.
+    pub epsilon: f32,
+}
+
+/// What a training run produced.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    /// The firmware blob (flagged trained).
+    pub blob: Vec<u8>,
+    /// Every episode.
+    pub episodes: Vec<EpisodeLog>,
+    /// Gradient updates made.
+    pub updates: usize,
+    /// Transitions collected.
+    pub transitions: usize,
+}
+
+struct Transition {
+    s: [f32; DQN_INPUTS],
+    a: u32,
+    r: f32,
+    s2: [f32; DQN_INPUTS],
+    terminal: bool,
+}
+
+/// The online network: one weight and bias Var per layer.
+struct Net {
+    layers: Vec<(Var, Var)>,
+}
+
+impl Net {
+    /// Uniform ±1/√fan_in initialisation from the seed (candle's own random
+    /// initialisers are not seeded per run).
+    fn new(widths: &[usize], rng: &mut oorandom::Rand32, dev: &Device) -> Result<Net, TrainError> {
+        let mut layers = Vec::new();
+        for w in widths.windows(2) {
+            let (n_in, n_out) = (w[0], w[1]);
+            let k = 1.0 / (n_in as f32).sqrt();
+            let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| (rng.rand_float() * 2.0 - 1.0) * k).collect() };
+            let wt = Var::from_tensor(&Tensor::from_vec(u(n_in * n_out), (n_out, n_in), dev)?)?;
+            let bt = Var::from_tensor(&Tensor::from_vec(u(n_out), n_out, dev)?)?;
+            layers.push((wt, bt));
+        }
+        Ok(Net { layers })
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        self.layers.iter().flat_map(|(w, b)| [w.clone(), b.clone()]).collect()
+    }
+
+    /// Deep copies of the weights (the target network).
+    fn snapshot(&self) -> Result<Vec<(Tensor, Tensor)>, TrainError> {
+        self.layers.iter().map(|(w, b)| Ok((w.as_tensor().copy()?, b.as_tensor().copy()?))).collect()
+    }
+
+    fn forward(layers: &[(Tensor, Tensor)], x: &Tensor) -> Result<Tensor, TrainError> {
+        let mut h = x.clone();
+        for (i, (w, b)) in layers.iter().enumerate() {
+            h = h.matmul(&w.t()?)?.broadcast_add(b)?;
+            if i + 1 < layers.len() {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
+    fn tensors(&self) -> Vec<(Tensor, Tensor)> {
+        self.layers.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect()
+    }
+
+    /// The firmware blob of the current weights.
+    fn blob(&self, widths: &[usize], name: &str) -> Result<Vec<u8>, TrainError> {
+        let mut params = Vec::new();
+        for (w, b) in &self.layers {
+            params.extend(w.as_tensor().flatten_all()?.to_vec1::<f32>()?);
+            params.extend(b.as_tensor().to_vec1::<f32>()?);
+        }
+        let mut out = vec![0u8; 64 * 1024];
+        let n = write_blob(name, widths, &params, FLAG_TRAINED, &mut out)
+            .ok_or_else(|| TrainError::Shape(widths.into()))?;
+        out.truncate(n);
+        Ok(out)
+    }
+}
+
+/// The controller's view of the readings: sanitised, a fault reusing the last good value.
+struct Eyes {
+    last_good: [u16; 3],
+    sensors: SensorConfig,
+}
+
+impl Eyes {
+    fn see(&mut self, r: &Readings) -> ([u16; 3], Option<f32>, Option<f32>) {
+        for (i, x) in r.tof.iter().enumerate() {
+            if let Some(v) = sanitise_reading(*x, &self.sensors) {
+                self.last_good[i] = v;
+            }
+        }
+        let bearing = r.goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
+        let dist = r.goal.map(|g| g.distance_m).filter(|d| d.is_finite());
+        (self.last_good, bearing, dist)
+    }
+}
+
+fn epsilon_at(cfg: &TrainConfig, episode: usize) -> f32 {
+    let span = (cfg.episodes as f32 * cfg.epsilon_decay_share).max(1.0);
+    let t = (episode as f32 / span).min(1.0);
+    cfg.epsilon_start + (cfg.epsilon_end - cfg.epsilon_start) * t
+}
+
+/// One double-DQN update on a sampled batch; returns the loss.
+fn update(
+    net: &Net,
+    target: &[(Tensor, Tensor)],
+    opt: &mut AdamW,
+    replay: &[Transition],
+    idx: &[usize],
+    gamma: f32,
+    dev: &Device,
+) -> Result<f32, TrainError> {
+    let n = idx.len();
+    let flat = |f: &dyn Fn(&Transition) -> [f32; DQN_INPUTS]| -> Vec<f32> {
+        idx.iter().flat_map(|i| f(&replay[*i])).collect()
+    };
+    let s = Tensor::from_vec(flat(&|t| t.s), (n, DQN_INPUTS), dev)?;
+    let s2 = Tensor::from_vec(flat(&|t| t.s2), (n, DQN_INPUTS), dev)?;
+    let a = Tensor::from_vec(idx.iter().map(|i| replay[*i].a).collect::<Vec<u32>>(), (n, 1), dev)?;
+    let r = Tensor::from_vec(idx.iter().map(|i| replay[*i].r).collect::<Vec<f32>>(), n, dev)?;
+    let live =
+        Tensor::from_vec(idx.iter().map(|i| f32::from(u8::from(!replay[*i].terminal))).collect::<Vec<f32>>(), n, dev)?;
+    let online = net.tensors();
+    // Double DQN: the online network picks a', the target network values it.
+    let next_a = Net::forward(&online, &s2)?.detach().argmax_keepdim(D::Minus1)?;
+    let next_q = Net::forward(target, &s2)?.gather(&next_a, 1)?.squeeze(1)?;
+    let y = (r + (next_q * live)?.affine(f64::from(gamma), 0.0)?)?.detach();
+    let q = Net::forward(&online, &s)?.gather(&a, 1)?.squeeze(1)?;
+    // Huber: 0.5·min(|d|,1)² + (|d| − min(|d|,1)).
+    let d = (q - y)?.abs()?;
+    let m = d.clamp(0f32, 1f32)?;
+    let loss = ((m.sqr()? * 0.5)? + (d - m)?)?.mean_all()?;
+    opt.backward_step(&loss)?;
+    Ok(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+}
+
+/// Trains a network in `worlds` (cycled episode by episode); `progress` is
+/// told about every episode.
+pub fn train(
+    worlds: &mut [World],
+    cfg: &TrainConfig,
+    mut progress: impl FnMut(&EpisodeLog),
+) -> Result<Trained, TrainError> {
+    if worlds.is_empty() {
+        return Err(TrainError::NoWorld);
+    }
+    let dev = Device::Cpu;
+    let widths: Vec<usize> = std::iter::once(DQN_INPUTS).chain(cfg.hidden.iter().copied()).chain([N_ACTIONS]).collect();
+    let mut rng = oorandom::Rand32::new(cfg.seed);
+    let net = Net::new(&widths, &mut rng, &dev)?;
+    let mut target = net.snapshot()?;
+    let mut opt = AdamW::new(net.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
+    let mut actor_blob = net.blob(&widths, &cfg.name)?;
+    let ccfg = ControllerConfig::default();
+    let agent_steps = usize::from(ccfg.learning.agent_period_steps.max(1));
+    let mut replay: Vec<Transition> = Vec::with_capacity(cfg.replay.min(1 << 20));
+    let mut next_slot = 0usize;
+    let mut updates = 0usize;
+    let mut transitions = 0usize;
+    let mut logs = Vec::with_capacity(cfg.episodes);
+    for ep in 0..cfg.episodes {
+        let wi = ep % worlds.len();
+        let world = &mut worlds[wi];
+        world.reset(episode_seed(cfg.seed, ep as u64));
+        let epsilon = epsilon_at(cfg, ep);
+        let mut eyes = Eyes { last_good: [ccfg.sensors.max_range_mm; 3], sensors: ccfg.sensors };
+        let (mut d, mut bearing, mut goal) = eyes.see(&world.sense());
+        let mut prev = Action::Stop;
+        let mut ret = 0.0f32;
+        let mut steps = 0usize;
+        let timeout_steps = (cfg.timeout_s * 10.0) as usize;
+        let outcome = loop {
+            let s = dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, prev);
+            let a = if rng.rand_float() < epsilon {
+                Action::ALL[rng.rand_range(0..N_ACTIONS as u32) as usize]
+            } else {
+                let mlp = Mlp::from_blob(&actor_blob).map_err(|_| TrainError::Shape(widths.clone()))?;
+                hybridnav_firmware::qlearning::argmax(&mlp.forward(&s)).0
+            };
+            let mut r = 0.0f32;
+            let mut end = None;
+            for _ in 0..agent_steps {
+                let res = world.step(MotorCommand::of(a, 1.0), 0.01);
+                let (nd, nb, ng) = eyes.see(&world.sense());
+                let progress_m = match (goal, ng) {
+                    (Some(g0), Some(g1)) => g0 - g1,
+                    _ => 0.0,
+                };
+                r += step_reward(&ccfg.reward, progress_m, nd.iter().copied().min().unwrap_or(0));
+                (d, bearing, goal) = (nd, nb, ng);
+                if let Some(o) = res.outcome() {
+                    end = Some(o);
+                    break;
+                }
+            }
+            steps += 1;
+            let (terminal, name) = match end {
+                Some(hybridnav_sim::Outcome::Success) => {
+                    r += ccfg.reward.goal;
+                    (true, Some("success"))
+                }
+                Some(hybridnav_sim::Outcome::Collision) => {
+                    r += ccfg.reward.collision;
+                    (true, Some("collision"))
+                }
+                Some(hybridnav_sim::Outcome::Timeout) => (false, Some("timeout")),
+                None if steps >= timeout_steps => (false, Some("timeout")),
+                None => (false, None),
+            };
+            ret += r;
+            let t = Transition {
+                s,
+                a: a.index() as u32,
+                r,
+                s2: dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, a),
+                terminal,
+            };
+            if replay.len() < cfg.replay {
+                replay.push(t);
+            } else {
+                replay[next_slot] = t;
+                next_slot = (next_slot + 1) % cfg.replay;
+            }
+            transitions += 1;
+            prev = a;
+            if replay.len() >= cfg.warmup.max(cfg.batch) {
+                let idx: Vec<usize> = (0..cfg.batch).map(|_| rng.rand_range(0..replay.len() as u32) as usize).collect();
+                update(&net, &target, &mut opt, &replay, &idx, cfg.gamma, &dev)?;
+                updates += 1;
+                if updates.is_multiple_of(cfg.target_every.max(1)) {
+                    target = net.snapshot()?;
+                }
+                if updates.is_multiple_of(cfg.actor_sync.max(1)) {
+                    actor_blob = net.blob(&widths, &cfg.name)?;
+                }
+            }
+            if let Some(n) = name {
+                break n;
+            }
+        };
+        let log = EpisodeLog { episode: ep, world: wi, outcome, episode_return: ret, steps, epsilon };
+        progress(&log);
+        logs.push(log);
+    }
+    Ok(Trained { blob: net.blob(&widths, &cfg.name)?, episodes: logs, updates, transitions })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hybridnav_sim::{OccupancyGrid, Point, Pose, Scenario};
+
+    /// An empty room: the goal straight ahead, nothing in the way.
+    fn room() -> World {
+        let rows: Vec<String> =
+            (0..40).map(|y| if y == 0 || y == 39 { "#".repeat(40) } else { format!("#{}#", ".".repeat(38)) }).collect();
+        let refs: Vec<&str> = rows.iter().map(String::as_str).collect();
+        let grid = OccupancyGrid::from_ascii(&refs, 0.05, Point::new(0.0, 0.0)).unwrap();
+        World::new(grid, Pose::new(0.4, 1.0, 0.0), Point::new(1.6, 1.0), Scenario::Static, 1).unwrap()
+    }
+
+    #[test]
+    fn a_short_run_learns_to_drive_to_a_goal_ahead_and_exports_a_trained_blob() {
+        let cfg = TrainConfig {
+            episodes: 200,
+            hidden: vec![8],
+            warmup: 200,
+            target_every: 100,
+            timeout_s: 10.0,
+            epsilon_decay_share: 0.5,
+            ..TrainConfig::default()
+        };
+        let mut worlds = [room()];
+        let t = train(&mut worlds, &cfg, |_| {}).unwrap();
+        assert_eq!(t.episodes.len(), 200);
+        assert!(t.updates > 0);
+        let mlp = Mlp::from_blob(&t.blob).unwrap();
+        assert!(mlp.trained(), "the blob says it was trained");
+        assert_eq!(mlp.widths(), &[9, 8, 4]);
+        // Open road, goal dead ahead: the trained network drives forward.
+        let x = dqn_inputs([1400, 1900, 1900], 2000, Some(0.0), Action::Forward);
+        let q = mlp.forward(&x);
+        let outcomes: Vec<_> = t.episodes.iter().map(|e| (e.outcome, e.steps)).collect();
+        assert_eq!(hybridnav_firmware::qlearning::argmax(&q).0, Action::Forward, "{q:?} {outcomes:?}");
+        let late: Vec<_> = t.episodes[150..].iter().filter(|e| e.outcome == "success").collect();
+        assert!(late.len() >= 40, "{:?}", &t.episodes[150..]);
+        // Reproducible: the same seed gives the same bytes.
+        let again = train(&mut [room()], &cfg, |_| {}).unwrap();
+        assert_eq!(again.blob, t.blob);
+    }
+}

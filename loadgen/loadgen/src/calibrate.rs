@@ -1,0 +1,153 @@
+//! Calibrating when the model may overrule the rules, from oracle-labelled
+//! decisions on training maps (the advice issue's step 7).
+//!
+//! For every labelled decision where both the rules' and the model's answers
+//! are oracle candidates, the model's **gain** is its answer's horizon score
+//! minus the rules' answer's score (both from the same counterfactual
+//! rollouts). Per situation:
+//!
+//! * scored answers (with a log-probability margin): the threshold θ is the
+//!   margin above which following the model gained the most in total, among
+//!   thresholds that keep at least `min_kept` decisions; if no threshold gains
+//!   anything, θ = [`MARGIN_NEVER`] (the rules always answer);
+//! * generated answers (no margin): all or nothing — θ = 0 when they gained
+//!   in total, else [`MARGIN_NEVER`].
+//!
+//! The thresholds become `llm.min_margin` for the measured runs of the same
+//! cell; the table of how often the model overrode the rules and how often
+//! that helped goes into the results.
+
+use crate::decisions::DecisionRecord;
+use hybridnav_config::MARGIN_NEVER;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// The calibration of one situation.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Calibration {
+    /// Situation name.
+    pub situation: &'static str,
+    /// Labelled decisions with both answers among the candidates.
+    pub decisions: usize,
+    /// Of which the model answered otherwise than the rules.
+    pub overrides: usize,
+    /// Of those, how many scored better than the rules' answer would have.
+    pub overrides_helped: usize,
+    /// Mean gain of the model over the rules, all decisions.
+    pub mean_gain: f32,
+    /// The chosen threshold (`MARGIN_NEVER`: the rules always).
+    pub threshold: f32,
+    /// Decisions the threshold keeps for the model.
+    pub kept: usize,
+    /// Their total gain.
+    pub kept_gain: f32,
+}
+
+/// Calibrates every situation that has labelled decisions.
+pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration> {
+    let mut by: BTreeMap<&'static str, Vec<(Option<f32>, f32)>> = BTreeMap::new();
+    let mut overrides: BTreeMap<&'static str, (usize, usize)> = BTreeMap::new();
+    for r in records {
+        let (Some(rules), Some(model)) = (r.regrets().0, r.regrets().1) else { continue };
+        let gain = rules - model;
+        by.entry(r.situation).or_default().push((r.model_margin, gain));
+        if r.model_advice != r.rules_advice {
+            let o = overrides.entry(r.situation).or_default();
+            o.0 += 1;
+            o.1 += usize::from(gain > 0.0);
+        }
+    }
+    by.into_iter()
+        .map(|(situation, mut rows)| {
+            let n = rows.len();
+            let total: f32 = rows.iter().map(|r| r.1).sum();
+            let (threshold, kept, kept_gain) = if rows.iter().all(|r| r.0.is_some()) {
+                rows.sort_by(|a, b| b.0.unwrap_or(0.0).total_cmp(&a.0.unwrap_or(0.0)));
+                let mut best = (MARGIN_NEVER, 0usize, 0.0f32);
+                let mut acc = 0.0f32;
+                for (i, (m, g)) in rows.iter().enumerate() {
+                    acc += g;
+                    let next_differs = rows.get(i + 1).is_none_or(|nx| nx.0 != *m);
+                    if i + 1 >= min_kept && next_differs && acc > best.2 {
+                        best = (m.unwrap_or(0.0), i + 1, acc);
+                    }
+                }
+                best
+            } else if total > 0.0 {
+                (0.0, n, total)
+            } else {
+                (MARGIN_NEVER, 0, 0.0)
+            };
+            let (o, h) = overrides.get(situation).copied().unwrap_or((0, 0));
+            Calibration {
+                situation,
+                decisions: n,
+                overrides: o,
+                overrides_helped: h,
+                mean_gain: if n == 0 { 0.0 } else { total / n as f32 },
+                threshold,
+                kept,
+                kept_gain,
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::oracle::{Candidate, OracleLabel};
+
+    fn rec(margin: Option<f32>, rules_score: f32, model_score: f32) -> DecisionRecord {
+        let c = |a: &str, s: f32| Candidate { advice: a.into(), answer: a.into(), score: s, good: true };
+        let best = rules_score.max(model_score);
+        DecisionRecord {
+            trigger_id: 1,
+            situation: "high_risk_avoidance",
+            sim_us: 0,
+            episode: 0,
+            rules: None,
+            answer: None,
+            answer_source: None,
+            applied: "llm",
+            applied_advice: None,
+            overrode_rules: false,
+            horizon: None,
+            good: None,
+            score: None,
+            end: None,
+            rules_advice: Some("left".into()),
+            model_advice: Some(if model_score == rules_score { "left".into() } else { "right".into() }),
+            oracle: Some(OracleLabel {
+                candidates: vec![c("left", rules_score), c("right", model_score)],
+                best: String::new(),
+                best_score: best,
+                no_advice_score: 0.0,
+                tolerance: 0.1,
+            }),
+            model_margin: margin,
+            fallback_reason: None,
+            trigger: None,
+        }
+    }
+
+    #[test]
+    fn the_threshold_keeps_the_confident_overrides_that_helped() {
+        // Confident overrides helped, unsure ones hurt: θ between them.
+        let rs = vec![
+            rec(Some(3.0), 0.0, 2.0),
+            rec(Some(2.5), 0.0, 1.0),
+            rec(Some(0.5), 0.0, -4.0),
+            rec(Some(0.2), 1.0, 1.0),
+        ];
+        let c = &calibrate(&rs, 1)[0];
+        assert_eq!((c.threshold, c.kept, c.overrides, c.overrides_helped), (2.5, 2, 3, 2));
+        assert!((c.kept_gain - 3.0).abs() < 1e-6);
+        // Overrides that never helped: the rules always answer.
+        let rs = vec![rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
+        assert_eq!(calibrate(&rs, 1)[0].threshold, MARGIN_NEVER);
+        // Generated answers (no margin): all or nothing by their total gain.
+        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.5, 0.0)], 1)[0].threshold, 0.0);
+        assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1)[0].threshold, MARGIN_NEVER);
+    }
+}

@@ -1,0 +1,128 @@
+//! `loadgen train-dqn`: trains the firmware's DQN in the simulator on the
+//! training maps (static and dynamic worlds alternating) with
+//! `hybridnav-dqn`, and writes the firmware blob, the per-episode log and the
+//! learning curve (success and mean return per block of episodes).
+
+use crate::experiment::TRAIN_MAPS;
+use crate::{plot, start_goal, write_json};
+use anyhow::Context;
+use clap::Args;
+use hybridnav_dqn::{TrainConfig, train};
+use hybridnav_sim::{OccupancyGrid, Scenario, World, WorldConfig};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Flags of `loadgen train-dqn`.
+#[derive(Args, Debug, Clone)]
+pub struct TrainDqnArgs {
+    /// Training maps (comma-separated YAML paths); never the measured ones.
+    #[arg(long, value_delimiter = ',', default_value = TRAIN_MAPS)]
+    maps: Vec<PathBuf>,
+    /// Training episodes (cycling over maps × {static, dynamic}).
+    #[arg(long, default_value_t = 1500)]
+    episodes: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 9)]
+    seed: u64,
+    /// Hidden layer widths (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "16,16")]
+    hidden: Vec<usize>,
+    /// Episode timeout, simulated seconds.
+    #[arg(long, default_value_t = 60.0)]
+    timeout_s: f64,
+    /// Where the blob goes.
+    #[arg(long, default_value = "out/dqn/dqn-trained.bin")]
+    out: PathBuf,
+    /// Episodes per point of the learning curve.
+    #[arg(long, default_value_t = 50)]
+    block: usize,
+    /// Show progress.
+    #[arg(long)]
+    progress: bool,
+}
+
+/// Runs the training.
+pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let mut worlds = Vec::new();
+    for map in &a.maps {
+        let grid = Arc::new(OccupancyGrid::load(map).with_context(|| format!("cannot load map {}", map.display()))?);
+        let (start, goal) = start_goal(map, None, None)?;
+        for scenario in [Scenario::Static, Scenario::Dynamic] {
+            let cfg = WorldConfig { timeout_s: a.timeout_s, ..WorldConfig::default() };
+            worlds.push(
+                World::with_config(grid.clone(), start, goal, scenario, a.seed, cfg)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?,
+            );
+        }
+    }
+    let cfg = TrainConfig {
+        episodes: a.episodes,
+        seed: a.seed,
+        hidden: a.hidden.clone(),
+        timeout_s: a.timeout_s,
+        ..TrainConfig::default()
+    };
+    let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
+    let trained = train(&mut worlds, &cfg, |e| {
+        if let Some(b) = &bar {
+            b.set_message(format!("ε {:.2} {}", e.epsilon, e.outcome));
+            b.inc(1);
+        }
+    })?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    std::fs::write(&a.out, &trained.blob).with_context(|| format!("cannot write {}", a.out.display()))?;
+    let blocks: Vec<(f64, f64, f64)> = trained
+        .episodes
+        .chunks(a.block.max(1))
+        .enumerate()
+        .map(|(i, b)| {
+            let n = b.len() as f64;
+            let s = b.iter().filter(|e| e.outcome == "success").count() as f64 / n;
+            let r = b.iter().map(|e| f64::from(e.episode_return)).sum::<f64>() / n;
+            (((i + 1) * a.block) as f64, s, r)
+        })
+        .collect();
+    let stem = a.out.with_extension("");
+    write_json(
+        &stem.with_extension("json"),
+        &serde_json::json!({
+            "config": cfg, "maps": a.maps, "wall_time_s": wall_s, "updates": trained.updates,
+            "transitions": trained.transitions, "blob_bytes": trained.blob.len(),
+            "blocks": blocks, "episodes": trained.episodes,
+        }),
+    )?;
+    let curve =
+        |k: usize| vec![("dqn".to_string(), blocks.iter().map(|p| (p.0, if k == 1 { p.1 } else { p.2 })).collect())];
+    let name = stem.file_name().and_then(|s| s.to_str()).unwrap_or("dqn").to_string();
+    plot::curves(
+        &stem.with_file_name(format!("{name}-success.svg")),
+        "DQN training: success per block",
+        ("episodes", "success"),
+        &curve(1),
+    )?;
+    plot::curves(
+        &stem.with_file_name(format!("{name}-return.svg")),
+        "DQN training: mean return per block",
+        ("episodes", "return"),
+        &curve(2),
+    )?;
+    for (x, s, r) in &blocks {
+        println!("episodes {x:>5.0}: success {:>3.0}%  mean return {r:>7.2}", s * 100.0);
+    }
+    println!(
+        "trained {} episodes ({} updates) in {wall_s:.0} s -> {} ({} bytes)",
+        a.episodes,
+        trained.updates,
+        a.out.display(),
+        trained.blob.len()
+    );
+    Ok(())
+}
