@@ -7,8 +7,10 @@ SHELL := /bin/bash
 CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
+# Where cargo puts the binaries (CARGO_TARGET_DIR when set).
+BIN := $(or $(CARGO_TARGET_DIR),target)/debug
 
-.PHONY: help deps model build test lint fmt demo bench firmware firmware-qemu clean
+.PHONY: help deps model build test lint fmt demo bench firmware firmware-qemu experiment experiment-quick train-dqn readme-check clean
 
 help:
 	@echo "make demo           simulated robot + real services + local LLM, report in out/demo/"
@@ -16,6 +18,10 @@ help:
 	@echo "make bench          criterion and HDR benchmarks (figures in docs/benchmarks.md)"
 	@echo "make firmware       build the STM32WB55 board binary, report flash/RAM"
 	@echo "make firmware-qemu  run the firmware under QEMU, report instructions per step"
+	@echo "make experiment     the paper's experiment, full profile (docs/results/; under 2 h on 2 cores)"
+	@echo "make experiment-quick  its smoke profile (a minute)"
+	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=1500)"
+	@echo "make readme-check   every command above from a clean clone, quick forms"
 
 deps:
 	@scripts/install-deps.sh
@@ -35,14 +41,33 @@ fmt:
 	$(CARGO) fmt --all
 	scripts/fmt-excluded.sh
 
+# Every test, the benches' smoke run (each benchmark once, small samples: see
+# benches/lib.rs) and the QEMU firmware check.
 test: deps model lint build
-	$(CARGO) test --workspace
+	$(CARGO) test --workspace --all-targets
+	$(CARGO) test --workspace --doc
 	firmware/scripts/qemu-test.sh
 
 demo: deps model build
-	target/debug/loadgen demo --out out/demo
+	$(BIN)/loadgen demo --out out/demo
 
+# The full profile of docs/results/ (see docs/experiment.md for the command it runs).
+experiment: deps model build
+	$(BIN)/loadgen experiment --out out/experiment --ablations rules-delayed,no-anytime,permanent-params,no-facts,reward-labels,empty-store,generate,no-calibration,no-oracle-examples --curve-episodes 100
+
+experiment-quick: deps model build
+	$(BIN)/loadgen experiment --quick --out out/experiment-quick
+
+EPISODES ?= 1500
+train-dqn: deps build
+	$(BIN)/loadgen train-dqn --episodes $(EPISODES) --out out/dqn/dqn-trained.bin
+
+readme-check:
+	scripts/check-readme-commands.sh
+
+# The serial hop drives the release serial-ingress: build it first.
 bench: deps model
+	$(CARGO) build --release -p serial-ingress
 	$(CARGO) bench --workspace
 
 firmware:

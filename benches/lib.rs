@@ -1,5 +1,11 @@
 //! Shared fixtures of the hybridnav benchmarks: one representative message of
-//! each kind, and a deterministic sensor trace for the controller.
+//! each kind, a deterministic sensor trace for the controller, and the run
+//! mode of the HDR benchmarks.
+//!
+//! **Smoke mode.** `cargo bench` passes `--bench` to every benchmark binary;
+//! `cargo test --benches` (what `make test` runs) does not. Criterion then runs
+//! each routine once; the HDR benchmarks ([`samples`]) take a hundredth of
+//! their samples. Either way every benchmark runs, so none can rot unnoticed.
 
 use heapless::Vec as HVec;
 use hybridnav_firmware::{GoalFix, Readings};
@@ -86,4 +92,15 @@ pub fn trace(n: usize) -> Vec<Readings> {
             }
         })
         .collect()
+}
+
+/// Whether this is a measuring run (`cargo bench`), not the smoke run of
+/// `cargo test --benches`.
+pub fn measuring() -> bool {
+    std::env::args().any(|a| a == "--bench")
+}
+
+/// `full` samples when measuring, a hundredth (at least 50) in smoke mode.
+pub fn samples(full: u32) -> u32 {
+    if measuring() { full } else { (full / 100).max(50) }
 }

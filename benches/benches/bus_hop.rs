@@ -17,9 +17,6 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-const N: u32 = 20_000;
-const WARMUP: u32 = 1_000;
-
 fn cfg(ns: &str) -> BusConfig {
     BusConfig { namespace: ns.into(), ..BusConfig::default() }
 }
@@ -100,7 +97,7 @@ fn iox(child_cpu: usize, poll: bool) -> Histogram<u64> {
             break;
         }
     }
-    for i in 0..N + WARMUP {
+    for i in 0..n_samples() + warmup() {
         seq += 1;
         let t = Instant::now();
         let _ = ping.publish(&BusTelemetry { seq, ..BusTelemetry::default() }, 0);
@@ -116,7 +113,7 @@ fn iox(child_cpu: usize, poll: bool) -> Histogram<u64> {
                 break;
             }
         }
-        if i >= WARMUP {
+        if i >= warmup() {
             let _ = h.record(t.elapsed().as_nanos() as u64);
         }
     }
@@ -133,17 +130,25 @@ fn uds(child_cpu: usize) -> Histogram<u64> {
     let (mut s, _) = l.accept().expect("accept");
     let mut h = Histogram::<u64>::new(3).expect("hist");
     let mut buf = [7u8; 32];
-    for i in 0..N + WARMUP {
+    for i in 0..n_samples() + warmup() {
         let t = Instant::now();
         s.write_all(&buf).expect("write");
         s.read_exact(&mut buf).expect("read");
-        if i >= WARMUP {
+        if i >= warmup() {
             let _ = h.record(t.elapsed().as_nanos() as u64);
         }
     }
     drop(s);
     let _ = child.wait();
     h
+}
+
+fn warmup() -> u32 {
+    hybridnav_benches::samples(1_000)
+}
+
+fn n_samples() -> u32 {
+    hybridnav_benches::samples(20_000)
 }
 
 fn main() {
@@ -161,7 +166,8 @@ fn main() {
     let placements: &[(usize, &str)] =
         if cores > 1 { &[(0, "one core"), (1, "two cores")] } else { &[(0, "one core")] };
     // Same run, same machine state: alternate twice to expose drift.
-    for round in 1..=2 {
+    let rounds = if hybridnav_benches::measuring() { 2 } else { 1 };
+    for round in 1..=rounds {
         for (cpu, place) in placements {
             report(&format!("iceoryx2 event-driven, {place} ({round})"), &iox(*cpu, false));
             report(&format!("unix stream socket, {place} ({round})"), &uds(*cpu));

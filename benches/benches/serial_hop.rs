@@ -16,8 +16,6 @@ use std::io::Read;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const N: u32 = 5_000;
-
 fn telemetry(seq: u32) -> Vec<u8> {
     encode_to_vec(&Message::Telemetry(Telemetry {
         seq,
@@ -52,7 +50,6 @@ fn report(name: &str, h: &Histogram<u64>) {
 
 fn ingress() -> Histogram<u64> {
     let bin = default_bin_dir().join("serial-ingress");
-    assert!(bin.is_file(), "{} missing: cargo build --release -p serial-ingress", bin.display());
     let dir = tempfile::tempdir().expect("dir");
     let mut cfg = Config::default();
     cfg.bus.namespace = unique_namespace("bench-ingress");
@@ -68,7 +65,7 @@ fn ingress() -> Histogram<u64> {
     let sub: Subscriber<topic::Telemetry> = bus.subscriber().expect("sub");
     let mut link = Link::open(&pty).expect("link");
     let mut h = Histogram::<u64>::new(3).expect("hist");
-    let frames: Vec<Vec<u8>> = (0..N).map(telemetry).collect();
+    let frames: Vec<Vec<u8>> = (0..n_samples()).map(telemetry).collect();
     for (i, f) in frames.iter().enumerate() {
         let t = Instant::now();
         link.write(f).expect("write");
@@ -103,7 +100,7 @@ fn pty_only() -> Histogram<u64> {
     let reader = std::thread::spawn(move || {
         let mut buf = [0u8; 64];
         let mut n = 0;
-        while n < N {
+        while n < n_samples() {
             let Ok(k) = slave.read(&mut buf) else { break };
             for b in &buf[..k] {
                 if *b == 0 {
@@ -115,7 +112,7 @@ fn pty_only() -> Histogram<u64> {
     });
     let mut h = Histogram::<u64>::new(3).expect("hist");
     let f = telemetry(1);
-    for _ in 0..N {
+    for _ in 0..n_samples() {
         let t = Instant::now();
         std::io::Write::write_all(&mut master, &f).expect("write");
         if let Ok(at) = rx.recv_timeout(Duration::from_secs(1)) {
@@ -127,7 +124,17 @@ fn pty_only() -> Histogram<u64> {
     h
 }
 
+fn n_samples() -> u32 {
+    hybridnav_benches::samples(5_000)
+}
+
 fn main() {
+    // Before any work: the binary this bench drives must be there.
+    let bin = default_bin_dir().join("serial-ingress");
+    if !bin.is_file() {
+        eprintln!("{} missing: `make bench` builds it (cargo build --release -p serial-ingress)", bin.display());
+        std::process::exit(2);
+    }
     report("pty hop (master -> slave)", &pty_only());
     report("serial-ingress hop", &ingress());
 }

@@ -839,11 +839,7 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
     md
 }
 
-fn plots(
-    a: &ExperimentArgs,
-    cells: &BTreeMap<String, Cell>,
-    curve: &Curves,
-) -> anyhow::Result<()> {
+fn plots(a: &ExperimentArgs, cells: &BTreeMap<String, Cell>, curve: &Curves) -> anyhow::Result<()> {
     for (metric, file, get) in [
         ("success", "success.svg", (|c: &Cell| c.success) as fn(&Cell) -> Option<Estimate>),
         ("collision", "collision.svg", |c: &Cell| c.collision),

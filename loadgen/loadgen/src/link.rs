@@ -343,4 +343,96 @@ mod tests {
         assert_eq!(v, vec![&[1, 2, 0][..], &[3, 0][..], &[0][..]]);
         assert_eq!(frames(&[]).count(), 0);
     }
+
+    /// The fake Pi: the other end of the pty, answering each trigger after
+    /// `delays` (one advice per delay, the first as the provisional rules
+    /// answer when there are two).
+    fn fake_pi(path: String, delays: Vec<u64>) -> std::thread::JoinHandle<()> {
+        std::thread::spawn(move || {
+            use hybridnav_protocol::{Action, Advice, AdviceSource, encode_to_vec};
+            use std::io::{Read, Write};
+            let mut port = serialport::new(&path, 115_200).timeout(Duration::from_millis(20)).open_native().unwrap();
+            let mut dec: Decoder = Decoder::new();
+            let mut buf = [0u8; 512];
+            let t = loop {
+                let n = port.read(&mut buf).unwrap_or(0);
+                if let Some(t) = dec.feed(&buf[..n]).find_map(|r| match r {
+                    Ok(Message::Trigger(t)) => Some(t),
+                    _ => None,
+                }) {
+                    break t;
+                }
+            };
+            let start = Instant::now();
+            let n = delays.len();
+            for (i, d) in delays.into_iter().enumerate() {
+                std::thread::sleep(Duration::from_millis(d).saturating_sub(start.elapsed()));
+                let source = if n > 1 && i == 0 { AdviceSource::Rules } else { AdviceSource::Llm };
+                let a = Advice {
+                    advice_id: 10 + i as u32,
+                    trigger_id: t.id,
+                    source,
+                    actions: heapless::Vec::from_slice(&[Action::Left]).unwrap(),
+                    ttl_ms: 400,
+                    ..Advice::default()
+                };
+                port.write_all(&encode_to_vec(&Message::Advice(a)).unwrap()).unwrap();
+            }
+        })
+    }
+
+    /// Steps simulated time from `t0` in 10 ms steps as fast as the link lets
+    /// it, until `n` advice frames are due; returns their due times.
+    fn run_until(link: &mut McuLink, t0: u64, n: usize) -> Vec<u64> {
+        let mut lat = Latencies::new();
+        let mut due = Vec::new();
+        let mut t = t0;
+        while due.len() < n && t < t0 + 5_000_000 {
+            t += 10_000;
+            link.wait_to_advance(t, &mut lat);
+            link.poll(t, &mut lat);
+            due.extend(link.take_due(t).into_iter().map(|(d, _)| d));
+        }
+        due
+    }
+
+    fn trigger_frame() -> Vec<u8> {
+        let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning).remove(0);
+        hybridnav_protocol::encode_to_vec(&Message::Trigger(t)).unwrap()
+    }
+
+    #[test]
+    fn an_advice_that_takes_l_is_due_at_simulated_t_plus_l() {
+        let pty = hybridnav_harness::Pty::new().unwrap();
+        let pi = fake_pi(pty.path().to_string(), vec![200]);
+        let fb = FeedbackConfig::default();
+        let mut link = McuLink::new(Link::open(&pty).unwrap(), Duration::from_secs(2), &fb, false, 0.0, 1);
+        let t0 = 1_000_000;
+        link.send(&trigger_frame(), t0).unwrap();
+        let due = run_until(&mut link, t0, 1);
+        pi.join().unwrap();
+        assert_eq!(due.len(), 1, "{:?}", link.stats);
+        let l = due[0] - t0;
+        // Charged what it took in wall time: at least the 200 ms the Pi waited,
+        // plus the hop and a thread wake-up (well under 100 ms).
+        assert!((200_000..300_000).contains(&l), "due {l} µs after the trigger");
+        assert_eq!((link.stats.late, link.stats.unanswered), (0, 0));
+    }
+
+    #[test]
+    fn a_provisional_and_a_final_advice_are_both_charged_from_the_trigger_and_neither_is_late() {
+        let pty = hybridnav_harness::Pty::new().unwrap();
+        let pi = fake_pi(pty.path().to_string(), vec![0, 250]);
+        let fb = FeedbackConfig::default();
+        let mut link = McuLink::new(Link::open(&pty).unwrap(), Duration::from_secs(2), &fb, false, 0.0, 1);
+        let t0 = 5_000_000;
+        link.send(&trigger_frame(), t0).unwrap();
+        let due = run_until(&mut link, t0, 2);
+        pi.join().unwrap();
+        assert_eq!(due.len(), 2);
+        assert!(due[0] - t0 < 100_000, "provisional due {} µs after", due[0] - t0);
+        assert!((250_000..350_000).contains(&(due[1] - t0)), "final due {} µs after", due[1] - t0);
+        assert_eq!((link.stats.rules, link.stats.llm, link.stats.late, link.stats.unanswered), (1, 1, 0, 0));
+        assert!(!link.waiting());
+    }
 }

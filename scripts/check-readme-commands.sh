@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Runs every command the README shows, from a clean clone of this checkout's
+# HEAD, the slow ones in their quick form, and fails if any fails or leaves an
+# untracked file in the tree. Builds reuse this checkout's target/ (the sources
+# are the clone's); set FULL=1 to run `make test` and `make bench` whole.
+#
+#   scripts/check-readme-commands.sh            # quick forms (see below)
+#   FULL=1 scripts/check-readme-commands.sh     # everything in full
+set -euo pipefail
+src=$(git -C "$(dirname "$0")/.." rev-parse --show-toplevel)
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+git clone -q "$src" "$work/hybridnav"
+cd "$work/hybridnav"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$src/target}"
+[ -d "$src/models" ] && cp -r "$src/models" models    # the model is git-ignored; fetch-model.sh checks its hash
+times=()
+step() {
+  local name=$1; shift
+  echo "== $name: $*"
+  local t0=$SECONDS
+  "$@"
+  times+=("$name $((SECONDS - t0)) s")
+}
+if [ "${FULL:-0}" = 1 ]; then
+  step "make test" make test
+  step "make bench" make bench
+else
+  # make test = lint + build + tests: the tests are CI's own run; here the
+  # first two and the benches' smoke run.
+  step "make test (lint, build)" make lint build
+  step "make bench (smoke)" cargo test -p hybridnav-benches --benches
+fi
+step "make demo" make demo
+step "make firmware" make firmware
+step "make firmware-qemu" make firmware-qemu
+step "make experiment (quick)" make experiment-quick
+step "make train-dqn (quick)" make train-dqn EPISODES=20
+left=$(git status --porcelain --untracked-files=all)
+if [ -n "$left" ]; then
+  echo "untracked or changed files left in the tree:" >&2
+  echo "$left" >&2
+  exit 1
+fi
+printf '%s\n' "${times[@]}"
+echo "every README command passed"
