@@ -55,3 +55,71 @@ fn every_committed_capture_replays_with_nothing_lost_and_every_trigger_answered(
         assert_eq!(n("decode_errors") > 0, garbage, "{}: decode_errors {}", cap.display(), n("decode_errors"));
     }
 }
+
+fn replay(args: &[&str], report: &std::path::Path) -> (std::process::Output, serde_json::Value) {
+    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
+    let out = Command::new(&loadgen)
+        .current_dir(root())
+        .arg("replay")
+        .args(args)
+        .arg("--report-json")
+        .arg(report)
+        .output()
+        .unwrap();
+    let r = serde_json::from_str(&std::fs::read_to_string(report).unwrap_or_default()).unwrap_or_default();
+    (out, r)
+}
+
+/// A noisy wire: every kind of damage at 5 % per frame. Every intact frame
+/// still reaches the bus, every intact trigger is answered, serial-ingress
+/// counts at least one bad frame per damaged one, no service restarts.
+#[test]
+fn a_capture_replayed_over_a_noisy_wire_loses_nothing_intact() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let report = tmp.path().join("r.json");
+    let cap = root().join("tests/captures/static-q-llm.mcap");
+    let (out, r) = replay(&[cap.to_str().unwrap(), "--max", "--corrupt", "all=0.05", "--corrupt-seed", "4"], &report);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k} in {r}"));
+    for kind in ["garbage", "overlong", "bitflip", "empty", "duplicate"] {
+        assert!(r["corrupted"][kind].as_u64().unwrap_or(0) > 0, "{kind} never happened: {r}");
+    }
+    assert_eq!(n("frames_ingested"), n("frames_sent"));
+    assert!(n("decode_errors") >= n("expected_bad_frames") && n("expected_bad_frames") > 0, "{r}");
+    assert_eq!((n("unanswered_triggers"), n("finals_missing"), n("service_restarts")), (0, 0, 0), "{r}");
+}
+
+/// A broken budget and a budget over a path without samples both fail the
+/// replay (exit status 1), each reported as what it is.
+#[test]
+fn an_impossible_budget_or_one_without_samples_fails_the_replay() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    // No anytime advice: no provisional answers, so no trigger_to_final samples.
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, "[llm]\nanytime = []\n").unwrap();
+    let report = tmp.path().join("r.json");
+    let cap = root().join("tests/captures/static-q-llm.mcap");
+    let (out, r) = replay(
+        &[
+            cap.to_str().unwrap(),
+            "--max",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--budget",
+            "controller_step=1ns@p100",
+            "--budget",
+            "trigger_to_final=1s@p99",
+        ],
+        &report,
+    );
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stdout));
+    let b = r["budgets"].as_array().unwrap();
+    assert_eq!((b[0]["status"].as_str(), b[0]["ok"].as_bool()), (Some("broken"), Some(false)), "{r}");
+    assert_eq!((b[1]["status"].as_str(), b[1]["samples"].as_u64()), (Some("no samples"), Some(0)), "{r}");
+    assert_eq!(r["ok"], false);
+}

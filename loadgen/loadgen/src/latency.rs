@@ -48,7 +48,7 @@ impl Latencies {
     /// Empty histograms for the four paths.
     pub fn new() -> Latencies {
         let mut hists = BTreeMap::new();
-        for p in ["trigger_to_advice", "trigger_to_final", "ingress_hop", "controller_step"] {
+        for p in PATHS {
             if let Ok(h) = Histogram::<u64>::new(3) {
                 hists.insert(p, h);
             }
@@ -112,7 +112,12 @@ pub struct BudgetResult {
     pub quantile: String,
     /// The observed value at that quantile, µs (0 without samples).
     pub observed_us: u64,
-    /// Whether observed ≤ limit.
+    /// Samples on the path.
+    pub samples: u64,
+    /// `ok`, `broken` (observed > limit) or `no samples` (nothing measured:
+    /// never a pass).
+    pub status: &'static str,
+    /// Whether observed ≤ limit over at least one sample.
     pub ok: bool,
 }
 
@@ -153,12 +158,15 @@ fn parse_quantile(s: &str) -> anyhow::Result<f64> {
     Ok(p / 100.0)
 }
 
+/// The latency paths.
+pub const PATHS: [&str; 4] = ["trigger_to_advice", "trigger_to_final", "ingress_hop", "controller_step"];
+
 /// Parses `NAME=DURATION@QUANTILE`, e.g. `trigger_to_advice=1s@p99`.
 pub fn parse_budget(s: &str) -> anyhow::Result<Budget> {
     let (name, rest) = s.split_once('=').with_context(|| format!("budget {s:?} must be NAME=DURATION@QUANTILE"))?;
     let (d, q) = rest.split_once('@').with_context(|| format!("budget {s:?} must be NAME=DURATION@QUANTILE"))?;
-    if !["trigger_to_advice", "ingress_hop", "controller_step"].contains(&name) {
-        bail!("unknown latency path {name:?} (trigger_to_advice, ingress_hop, controller_step)");
+    if !PATHS.contains(&name) {
+        bail!("unknown latency path {name:?} ({})", PATHS.join(", "));
     }
     Ok(Budget { name: name.to_string(), limit: parse_duration(d)?, quantile: parse_quantile(q)? })
 }
@@ -168,11 +176,13 @@ fn quantile_name(q: f64) -> String {
     if (p - p.round()).abs() < 1e-9 { format!("p{}", p.round() as u64) } else { format!("p{p}") }
 }
 
-/// Checks budgets against the histograms.
+/// Checks budgets against the histograms. A budget over a path without a
+/// sample is `no samples`, not ok.
 pub fn check(budgets: &[Budget], lat: &Latencies) -> Vec<BudgetResult> {
     budgets
         .iter()
         .map(|b| {
+            let samples = lat.hist(&b.name).map_or(0, |h| h.len());
             let observed = lat.hist(&b.name).map_or(0, |h| {
                 if h.is_empty() {
                     0
@@ -183,12 +193,21 @@ pub fn check(budgets: &[Budget], lat: &Latencies) -> Vec<BudgetResult> {
                 }
             });
             let limit_us = b.limit.as_micros() as u64;
+            let status = if samples == 0 {
+                "no samples"
+            } else if observed <= limit_us {
+                "ok"
+            } else {
+                "broken"
+            };
             BudgetResult {
                 name: b.name.clone(),
                 limit_us,
                 quantile: quantile_name(b.quantile),
                 observed_us: observed,
-                ok: observed <= limit_us,
+                samples,
+                status,
+                ok: status == "ok",
             }
         })
         .collect()
@@ -221,12 +240,15 @@ mod tests {
             l.record("trigger_to_advice", Duration::from_micros(us * 10_000));
         }
         let r = check(&default_budgets(), &l);
-        // p99 of 10..1000 ms is 990 ms: within 1 s. No controller samples: 0, ok.
+        // p99 of 10..1000 ms is 990 ms: within 1 s. No controller samples:
+        // reported as such and not ok.
         assert_eq!(r[1].quantile, "p99");
         assert!(r[1].ok && (989_000..=991_000).contains(&r[1].observed_us), "{r:?}");
-        assert!(r[0].ok && r[0].observed_us == 0);
+        assert!(!r[0].ok && r[0].samples == 0 && r[0].status == "no samples", "{r:?}");
+        assert_eq!(r[1].status, "ok");
         let tight = [parse_budget("trigger_to_advice=500ms@p50").unwrap()];
         assert!(!check(&tight, &l)[0].ok);
+        assert_eq!(check(&tight, &l)[0].status, "broken");
         assert_eq!(l.summary()["trigger_to_advice"].count, 100);
     }
 }

@@ -11,6 +11,7 @@
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
 
 mod calibrate;
+mod corrupt;
 mod decisions;
 mod demo;
 mod experiment;
@@ -176,6 +177,13 @@ struct ReplayArgs {
     /// Where the services' config, RAG store and log go (default: a temporary directory).
     #[arg(long)]
     work_dir: Option<PathBuf>,
+    /// Damage the wire: KIND=RATE[,...], kinds garbage, overlong, bitflip, empty,
+    /// duplicate, or all; RATE per frame in [0, 1].
+    #[arg(long)]
+    corrupt: Option<String>,
+    /// Seed of the damage.
+    #[arg(long, default_value_t = 1)]
+    corrupt_seed: u64,
 }
 
 /// The service config: the given file, or the defaults; the default model path
@@ -304,6 +312,8 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
         budgets,
         service_config: service_config(a.config.as_deref())?,
         work_dir: dir,
+        corrupt: a.corrupt.as_deref().map(|c| corrupt::Corruption::parse(c, a.corrupt_seed)).transpose()?,
+        default_budgets: a.budgets.is_empty(),
     };
     let r = replay::run(&o)?;
     if let Some(p) = &a.report_json {
@@ -326,12 +336,14 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
     }
     for b in &r.budgets {
         println!(
-            "  budget {}={}us@{}: observed {} us {}",
-            b.name,
-            b.limit_us,
-            b.quantile,
-            b.observed_us,
-            if b.ok { "ok" } else { "BROKEN" }
+            "  budget {}={}us@{}: observed {} us over {} samples: {}",
+            b.name, b.limit_us, b.quantile, b.observed_us, b.samples, b.status
+        );
+    }
+    if !r.corrupted.is_empty() {
+        println!(
+            "  corrupted {:?}: serial-ingress counted {} bad frames (at least {} expected); services restarted {}",
+            r.corrupted, r.decode_errors, r.expected_bad_frames, r.service_restarts
         );
     }
     println!("ok={}", r.ok);

@@ -11,10 +11,16 @@
 //!   rules answer is followed by a final one: `trigger_to_final`. Each frame written is matched with its
 //!   sample on the bus: `ingress_hop`. `controller_step` times the firmware's
 //!   `Controller::step` on this host, fed with the captured telemetry distances.
+//! * `--corrupt KIND=RATE,...` damages the wire on the way ([`crate::corrupt`]):
+//!   the damage is counted by kind (`corrupted`), and serial-ingress must count
+//!   at least `expected_bad_frames` bad frames.
 //! * A broken budget, a frame that never reached the bus, a trigger without
-//!   advice, or a provisional answer without its final one makes the run fail
-//!   (exit status 1).
+//!   advice, a provisional answer without its final one, fewer bad frames
+//!   counted than damaged, or a service restarted makes the run fail (exit
+//!   status 1). A damaged capture file (truncated, a corrupt record) is
+//!   replayed up to the damage, which `replay.capture_damaged` reports.
 
+use crate::corrupt::{Corruption, Corruptor};
 use crate::latency::{Budget, BudgetResult, Latencies, LatencySummary, check};
 use crate::link::{decode, frames};
 use anyhow::Context;
@@ -48,6 +54,10 @@ pub struct ReplayOptions {
     pub service_config: Config,
     /// Work directory of the services loadgen starts.
     pub work_dir: PathBuf,
+    /// Damage the wire (`--corrupt`).
+    pub corrupt: Option<Corruption>,
+    /// `budgets` are the defaults, not the user's.
+    pub default_budgets: bool,
 }
 
 /// The replay report (JSON keys are a contract).
@@ -74,6 +84,12 @@ pub struct ReplayReport {
     pub unanswered_triggers: u64,
     /// Triggers answered provisionally whose final answer never came.
     pub finals_missing: u64,
+    /// Damage done by `--corrupt`, by kind.
+    pub corrupted: BTreeMap<&'static str, u64>,
+    /// Of it, what serial-ingress must count as bad frames (at least).
+    pub expected_bad_frames: u64,
+    /// Services the supervisor restarted during the replay (must be 0).
+    pub service_restarts: u64,
     /// Latency paths, µs.
     pub latency_us: BTreeMap<String, LatencySummary>,
     /// Budgets checked.
@@ -156,6 +172,10 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
     })?;
     ready_rx.recv().context("bus probe thread died")??;
     Ok(rx)
+}
+
+fn restarts(m: &Monitor) -> u64 {
+    m.counters("hybridnav").values().sum()
 }
 
 fn decode_errors(m: &Monitor) -> u64 {
@@ -265,9 +285,11 @@ struct Sent {
 
 /// Writes the capture's records with their timing (scaled by `speed`),
 /// taking in answers and bus samples meanwhile.
+#[allow(clippy::too_many_arguments)]
 fn send_records(
     records: &[hybridnav_capture::Record],
     speed: Option<f64>,
+    mut corrupt: Option<&mut Corruptor>,
     link: &mut Link,
     bus: &Receiver<(Key, Instant)>,
     ing: &mut Ingestion,
@@ -287,8 +309,16 @@ fn send_records(
             }
         }
         let now = Instant::now();
-        link.write(&r.bytes)?;
-        for f in frames(&r.bytes) {
+        let damaged;
+        let bytes = match corrupt.as_deref_mut() {
+            Some(c) => {
+                damaged = c.apply(&r.bytes);
+                &damaged
+            }
+            None => &r.bytes,
+        };
+        link.write(bytes)?;
+        for f in frames(bytes) {
             let Some(m) = decode(f) else { continue };
             let Some(k) = key_of(&m) else { continue };
             ing.written(k, now);
@@ -344,11 +374,14 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let mut monitor = Monitor::new(&cfg, "loadgen-replay-monitor")?;
     monitor.poll(Duration::from_millis(2 * cfg.bus.heartbeat_ms))?;
     let errors_before = decode_errors(&monitor);
+    let restarts_before = restarts(&monitor);
+    let mut corruptor = o.corrupt.clone().map(Corruptor::new);
 
     let mut lat = Latencies::new();
     let mut ing = Ingestion::default();
     let mut answers = Answers::default();
-    let sent = send_records(&records, o.speed, &mut link, &bus_rx, &mut ing, &mut answers, &mut lat)?;
+    let sent =
+        send_records(&records, o.speed, corruptor.as_mut(), &mut link, &bus_rx, &mut ing, &mut answers, &mut lat)?;
     // Wait for the last answers and samples: a deadline and a margin.
     let end = Instant::now() + Duration::from_millis(cfg.prompt.deadline_ms + 1500);
     while Instant::now() < end && (answers.waiting() || ing.ingested() < ing.sent) {
@@ -359,13 +392,28 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     stop.store(true, Ordering::Relaxed);
     monitor.poll(Duration::from_millis(2 * cfg.bus.heartbeat_ms))?;
     let errors = decode_errors(&monitor).saturating_sub(errors_before);
+    let service_restarts = restarts(&monitor).saturating_sub(restarts_before);
+    let expected_bad_frames = corruptor.as_ref().map_or(0, Corruptor::expected_bad_frames);
     time_controller(sent.policy, &sent.distances, &mut lat)?;
 
     let frames_ingested = ing.ingested();
-    let budgets = check(&o.budgets, &lat);
+    // A default budget over triggers does not apply to a capture that has none;
+    // one the user asked for does, and fails without samples.
+    let applicable: Vec<_> = o
+        .budgets
+        .iter()
+        .filter(|b| !o.default_budgets || sent.triggers > 0 || !b.name.starts_with("trigger_to"))
+        .cloned()
+        .collect();
+    let budgets = check(&applicable, &lat);
     let unanswered = answers.open.len() as u64;
     let finals_missing = answers.finals.len() as u64;
-    let ok = budgets.iter().all(|b| b.ok) && frames_ingested == ing.sent && unanswered == 0 && finals_missing == 0;
+    let ok = budgets.iter().all(|b| b.ok)
+        && frames_ingested == ing.sent
+        && unanswered == 0
+        && finals_missing == 0
+        && errors >= expected_bad_frames
+        && service_restarts == 0;
     let mut replay = BTreeMap::new();
     replay.insert("capture", o.file.display().to_string().into());
     replay.insert("metadata", serde_json::to_value(&cap.metadata)?);
@@ -374,6 +422,10 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     replay.insert("send_time_s", sent.seconds.into());
     let rate = if sent.seconds > 0.0 { ing.sent as f64 / sent.seconds } else { 0.0 };
     replay.insert("frame_rate_hz", rate.into());
+    replay.insert("capture_damaged", cap.damaged.clone().map_or(serde_json::Value::Null, Into::into));
+    if let Some(c) = &o.corrupt {
+        replay.insert("corrupt", serde_json::to_value(c)?);
+    }
     Ok(ReplayReport {
         frames_sent: ing.sent,
         frames_ingested,
@@ -385,6 +437,9 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         advice_rules: answers.rules,
         unanswered_triggers: unanswered,
         finals_missing,
+        corrupted: corruptor.map(|c| c.counts).unwrap_or_default(),
+        expected_bad_frames,
+        service_restarts,
         latency_us: lat.summary(),
         budgets,
         ok,

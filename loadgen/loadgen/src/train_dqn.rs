@@ -31,6 +31,15 @@ pub struct TrainDqnArgs {
     /// Episode timeout, simulated seconds.
     #[arg(long, default_value_t = 60.0)]
     timeout_s: f64,
+    /// Discount per agent step (10 Hz).
+    #[arg(long, default_value_t = 0.9)]
+    gamma: f32,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Updates between target-network copies.
+    #[arg(long, default_value_t = 1000)]
+    target_every: usize,
     /// Where the blob goes.
     #[arg(long, default_value = "out/dqn/dqn-trained.bin")]
     out: PathBuf,
@@ -62,6 +71,9 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         seed: a.seed,
         hidden: a.hidden.clone(),
         timeout_s: a.timeout_s,
+        gamma: a.gamma,
+        lr: a.lr,
+        target_every: a.target_every,
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));

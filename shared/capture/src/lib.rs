@@ -157,6 +157,9 @@ pub struct Capture {
     pub records: Vec<Record>,
     /// Metadata of the raw channels.
     pub metadata: BTreeMap<String, String>,
+    /// Why reading stopped early: the file is damaged (truncated, a corrupt
+    /// record) after the records above, which are kept; `None` when whole.
+    pub damaged: Option<String>,
 }
 
 impl Capture {
@@ -166,7 +169,11 @@ impl Capture {
     }
 }
 
-/// Reads the raw records of a capture (a missing footer is tolerated).
+/// Reads the raw records of a capture. A missing footer is tolerated (a
+/// recorder that crashed); so is damage further on — a truncated file, a
+/// corrupt record: reading stops there, keeps every record before it and says
+/// why in [`Capture::damaged`]. A file with no readable raw record at all is
+/// an error.
 pub fn read(path: &Path) -> Result<Capture, CaptureError> {
     let name = path.display().to_string();
     let buf = std::fs::read(path).map_err(|source| CaptureError::Io { path: name.clone(), source })?;
@@ -174,7 +181,14 @@ pub fn read(path: &Path) -> Result<Capture, CaptureError> {
     let mut cap = Capture::default();
     let mut seen = false;
     for m in stream {
-        let m = m?;
+        let m = match m {
+            Ok(m) => m,
+            Err(e) if seen => {
+                cap.damaged = Some(e.to_string());
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
         let direction = match m.channel.topic.as_str() {
             TOPIC_MCU_TO_PI => Direction::McuToPi,
             TOPIC_PI_TO_MCU => Direction::PiToMcu,
@@ -201,6 +215,28 @@ pub fn now_ns() -> u64 {
 mod tests {
     use super::*;
     use hybridnav_protocol::{FIRMWARE_VERSION, Heartbeat, McuCounters, encode_to_vec};
+
+    #[test]
+    fn a_truncated_capture_keeps_every_record_before_the_damage() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.mcap");
+        let mut w = CaptureWriter::create(&path, "test", &[]).unwrap();
+        for i in 0..50u64 {
+            w.raw(Direction::McuToPi, 1000 + i, &[1, 2, 3, i as u8, 0]).unwrap();
+        }
+        w.finish().unwrap();
+        let whole = std::fs::read(&path).unwrap();
+        assert!(read(&path).unwrap().damaged.is_none());
+        // Cut in the middle of the records: the ones before the cut survive.
+        std::fs::write(&path, &whole[..whole.len() / 2]).unwrap();
+        let c = read(&path).unwrap();
+        assert!(c.damaged.is_some(), "the cut is reported");
+        assert!(c.records.len() > 5 && c.records.len() < 50, "{}", c.records.len());
+        assert!(c.records.iter().enumerate().all(|(i, r)| r.bytes == [1, 2, 3, i as u8, 0]));
+        // Nothing readable at all is an error, not an empty capture.
+        std::fs::write(&path, &whole[..40]).unwrap();
+        assert!(read(&path).is_err());
+    }
 
     #[test]
     fn raw_records_round_trip_byte_exact_with_metadata() {
