@@ -116,7 +116,7 @@ impl Corruptor {
                 out[i] ^= 1 << self.rng.rand_range(0..8);
             }
             if self.hit("duplicate") {
-                out.extend_from_slice(&out[start..].to_vec());
+                out.extend_from_within(start..);
             }
         }
         out
