@@ -46,7 +46,15 @@ pub fn candidates(t: &Trigger) -> Vec<Answer> {
         TriggerContext::HighRiskAvoidance { .. } | TriggerContext::NavigationOptimization { .. } => {
             allowed.into_iter().map(Answer::Action).collect()
         }
-        TriggerContext::DeadlockResolution { .. } => escapes(&allowed).into_iter().map(Answer::Actions).collect(),
+        TriggerContext::DeadlockResolution { .. } => {
+            let mut out: Vec<Answer> = escapes(&allowed).into_iter().map(Answer::Actions).collect();
+            // E.g. all three readings close: the rules' stop-stop-stop.
+            let rules = crate::fallback(t);
+            if !out.contains(&rules) {
+                out.push(rules);
+            }
+            out
+        }
         TriggerContext::QTableEnhancement { low_q } => {
             let n = low_q.len().min(hybridnav_protocol::MAX_Q_ADJUST);
             (0..1u32 << n)
@@ -120,6 +128,10 @@ mod tests {
         let c = candidates(dl);
         assert!(c.contains(&Answer::Actions(vec![Action::Left, Action::Left, Action::Left])));
         assert!(c.iter().all(|a| !matches!(a, Answer::Actions(v) if v.contains(&Action::Forward))), "{c:?}");
+        // Everything close: only stopping is allowed, and the rules' stop-stop-stop is a candidate.
+        let mut boxed = dl.clone();
+        boxed.distances_mm = [60, 60, 60];
+        assert!(candidates(&boxed).contains(&crate::fallback(&boxed)), "{:?}", candidates(&boxed));
         let q = ts.iter().find(|t| t.situation() == Situation::QTableEnhancement).unwrap();
         assert_eq!(candidates(q).len(), 4, "two entries: four combinations");
     }

@@ -80,6 +80,27 @@
 //! version 0.1.0, varint 1000 = `e8 07`, eight zero counters); raw = `01` ‖ body ‖
 //! CRC; the test `heartbeat_bytes_are_as_documented` pins these bytes.
 //!
+//! ## What an advice means over time
+//!
+//! * **Actions** are driven in order for `ttl_ms` in total, through the MCU's
+//!   safety shield.
+//! * **Parameters** (`epsilon`, `alpha`, `speed`) are *lent*: they hold for
+//!   `ttl_ms` (the MCU caps it at its `max_ttl_ms`, 3 s by default), then the
+//!   MCU's own values return — its ε schedule, its α, its speed; an episode
+//!   end returns them too. `q_adjust` changes the table for good (the table
+//!   keeps learning from there).
+//! * **A newer advice** for the same trigger replaces the one being followed.
+//! * **Anytime advice**: an advice of source `Rules` is provisional; the Pi
+//!   sends a final advice (source `Llm`, or `Fallback` when the model could not
+//!   answer) for the same trigger and round. Final content equal to the
+//!   provisional's confirms it (the running advice goes on under the final's
+//!   id); other content replaces it, but only while the provisional advice is
+//!   still being driven — later, the final is ignored as too late.
+//! * **Horizon**: a few seconds after each trigger (3 s by default) the MCU
+//!   sends a [`Horizon`] frame with what followed — collision, goal, smallest
+//!   readings, progress toward the goal, the rewards — tagged with the last
+//!   advice it applied for that trigger; the Pi labels the advice from it.
+//!
 //! ## Decoding a stream
 //!
 //! [`Decoder::feed`] takes chunks of any size and yields one result per frame.

@@ -1,0 +1,51 @@
+//! The advice oracle end to end: a simulated run with the real services (the
+//! rule-based advisor answering) labels every trigger with counterfactual
+//! rollouts of every candidate answer.
+
+use hybridnav_e2e::{exclusive, require_binaries, root};
+use std::process::Command;
+
+#[test]
+fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("decisions.jsonl");
+    let report = tmp.path().join("r.json");
+    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
+    let run = Command::new(&loadgen)
+        .current_dir(root())
+        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", "dynamic"])
+        .args(["--method", "q-rules", "--episodes", "2", "--seed", "3", "--oracle", "--decisions"])
+        .arg(&out)
+        .arg("--report-json")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(lines.len() >= 3, "too few triggers to check: {}", lines.len());
+    let mut labelled = 0;
+    for d in &lines {
+        let Some(o) = d["oracle"].as_object() else { continue };
+        labelled += 1;
+        let cands = o["candidates"].as_array().unwrap();
+        assert!(!cands.is_empty(), "{d}");
+        let best = o["best_score"].as_f64().unwrap();
+        assert!(cands.iter().all(|c| c["score"].as_f64().unwrap() <= best + 1e-6), "{d}");
+        assert!(cands.iter().any(|c| c["advice"] == o["best"]), "{d}");
+        // The rules answered everything: their answer is a candidate, so its
+        // regret is known and never negative.
+        let rules = d["rules_advice"].as_str().unwrap();
+        let r = cands.iter().find(|c| c["advice"] == rules).unwrap_or_else(|| panic!("{rules} not a candidate: {d}"));
+        assert!(best - r["score"].as_f64().unwrap() >= -1e-6);
+        assert!(d["good"].is_boolean(), "every trigger gets its horizon label: {d}");
+    }
+    // A trigger in the last steps of an episode may end with it before its
+    // rollouts can run; every other one is labelled.
+    assert!(labelled + 2 >= lines.len(), "{labelled} of {}", lines.len());
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let by = r["advice_by_situation"].as_object().unwrap();
+    assert!(by.values().any(|s| s["oracle"]["rules"]["n"].as_u64().unwrap_or(0) > 0), "{r}");
+}
