@@ -393,3 +393,54 @@ fn serial_ingress_survives_the_port_going_away_and_resumes_when_it_returns() {
     }
     assert!(got >= 10, "no telemetry after the port came back\n{}", services.log());
 }
+
+fn horizon(trigger_id: u32, advice_id: u32, situation: Situation, end: HorizonEnd) -> Message {
+    Message::Horizon(Horizon {
+        trigger_id,
+        advice_id,
+        situation,
+        elapsed_ms: 3000,
+        end,
+        min_distance_mm: 40,
+        final_distance_mm: 40,
+        near_miss_steps: 50,
+        progress_mm: -200,
+        reward: -12.0,
+    })
+}
+
+/// A parameter advice whose horizon condemns it (a collision) gets one
+/// correction — round 1, source `correction`, from the model — and no more
+/// (`feedback.max_correction_rounds` = 1); an action advice condemned the same
+/// way gets none (the situation is gone).
+#[test]
+fn a_condemned_parameter_advice_is_corrected_once_and_an_action_advice_never() {
+    let _x = exclusive();
+    let mut cfg = base_config();
+    cfg.prompt.deadline_ms = 5_000;
+    let mut rig = Rig::start(cfg, "corrections", true);
+    rig.mcu.send(&hello());
+    let ts = samples::all(Policy::QLearning);
+    let mut speed = ts.iter().find(|t| t.situation() == Situation::AdaptiveSpeed).unwrap().clone();
+    speed.id = 4001;
+    rig.mcu.send(&Message::Trigger(speed.clone()));
+    let (_, first, _) = rig.mcu.final_advice(Duration::from_secs(8)).expect("first answer");
+    assert_eq!((first.trigger_id, first.round), (4001, 0));
+    rig.mcu.send(&horizon(4001, first.advice_id, Situation::AdaptiveSpeed, HorizonEnd::Collision));
+    let (_, fix, _) =
+        rig.mcu.final_advice(Duration::from_secs(8)).unwrap_or_else(|| panic!("no correction\n{}", rig.services.log()));
+    assert_eq!((fix.trigger_id, fix.round, fix.source), (4001, 1, AdviceSource::Correction), "{fix:?}");
+    // Condemned again: the round limit holds.
+    rig.mcu.send(&horizon(4001, fix.advice_id, Situation::AdaptiveSpeed, HorizonEnd::Collision));
+    assert!(rig.mcu.advice(Duration::from_secs(3)).is_none(), "a second correction round");
+    // An action advice condemned the same way is not corrected.
+    let mut hr = ts.iter().find(|t| t.situation() == Situation::HighRiskAvoidance).unwrap().clone();
+    hr.id = 4002;
+    rig.mcu.send(&Message::Trigger(hr));
+    let (_, a, _) = rig.mcu.final_advice(Duration::from_secs(8)).expect("answer");
+    rig.mcu.send(&horizon(4002, a.advice_id, Situation::HighRiskAvoidance, HorizonEnd::Collision));
+    assert!(rig.mcu.advice(Duration::from_secs(3)).is_none(), "an action advice was corrected");
+    let mut m = Monitor::new(&rig.services.config, "e2e-corrections-mon").unwrap();
+    assert!(m.wait_for("feedback-evaluator", Duration::from_secs(3), |c| c.get("corrections") == Some(&1)).unwrap());
+    assert!(m.counters("feedback-evaluator")["labelled"] >= 3);
+}

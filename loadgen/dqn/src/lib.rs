@@ -27,6 +27,8 @@
 //! * The target network is a copy of the online one every `target_every` updates.
 //! * ε falls linearly from `epsilon_start` to `epsilon_end` over the first
 //!   `epsilon_decay_share` of the episodes.
+//! * Optionally a teacher network acts in the first episodes (see
+//!   [`TrainConfig::teacher`]); the learner never copies it, it learns values.
 //! * The actor uses the firmware's own [`hybridnav_firmware::Mlp`] on a blob
 //!   exported from the online network every `actor_sync` updates, so what is
 //!   trained is exactly what the MCU will run.
@@ -94,6 +96,14 @@ pub struct TrainConfig {
     pub timeout_s: f64,
     /// The blob's name.
     pub name: String,
+    /// A teacher network (a firmware blob) that acts — ε-greedily — in the
+    /// first `teacher_episodes` episodes instead of the learner: Q-learning is
+    /// off-policy, so the learner learns the values of its own greedy policy
+    /// from the teacher's (better than random) trajectories.
+    #[serde(skip)]
+    pub teacher: Option<Vec<u8>>,
+    /// Episodes the teacher acts in.
+    pub teacher_episodes: usize,
 }
 
 impl Default for TrainConfig {
@@ -114,6 +124,8 @@ impl Default for TrainConfig {
             epsilon_decay_share: 0.6,
             timeout_s: 60.0,
             name: "dqn-trained-v1".into(),
+            teacher: None,
+            teacher_episodes: 0,
         }
     }
 }
@@ -313,10 +325,14 @@ pub fn train(
         let timeout_steps = (cfg.timeout_s * 10.0) as usize;
         let outcome = loop {
             let s = dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, prev);
+            let actor = match &cfg.teacher {
+                Some(t) if ep < cfg.teacher_episodes => t.as_slice(),
+                _ => actor_blob.as_slice(),
+            };
             let a = if rng.rand_float() < epsilon {
                 Action::ALL[rng.rand_range(0..N_ACTIONS as u32) as usize]
             } else {
-                let mlp = Mlp::from_blob(&actor_blob).map_err(|_| TrainError::Shape(widths.clone()))?;
+                let mlp = Mlp::from_blob(actor).map_err(|_| TrainError::Shape(widths.clone()))?;
                 hybridnav_firmware::qlearning::argmax(&mlp.forward(&s)).0
             };
             let mut r = 0.0f32;

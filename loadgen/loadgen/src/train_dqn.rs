@@ -40,6 +40,10 @@ pub struct TrainDqnArgs {
     /// Updates between target-network copies.
     #[arg(long, default_value_t = 1000)]
     target_every: usize,
+    /// Episodes in which the hand-set reactive network (the firmware's
+    /// baseline) acts instead of the learner, ε-greedily; 0: none.
+    #[arg(long, default_value_t = 0)]
+    teacher_episodes: usize,
     /// Where the blob goes.
     #[arg(long, default_value = "out/dqn/dqn-trained.bin")]
     out: PathBuf,
@@ -74,6 +78,8 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         gamma: a.gamma,
         lr: a.lr,
         target_every: a.target_every,
+        teacher: (a.teacher_episodes > 0).then(|| hybridnav_firmware::dqn::DEFAULT_BLOB.to_vec()),
+        teacher_episodes: a.teacher_episodes,
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));

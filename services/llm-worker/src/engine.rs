@@ -152,13 +152,77 @@ pub struct LlamaEngine {
     cfg: EngineConfig,
     cache: HashMap<String, Cached>,
     current: Option<(String, usize)>,
-    tail_us_per_token: f64,
-    gen_us_per_token: f64,
-    gen_tokens: HashMap<String, f64>,
+    cost: CostModel,
     /// Prefix lookups that found a kept state.
     pub hits: u64,
     /// Prefix lookups that had to evaluate the prefix.
     pub misses: u64,
+}
+
+/// The engine's running estimate of what a request costs, from which it
+/// refuses at once a request it cannot finish in time.
+///
+/// Only requests that run update it — so one slow spike (a page fault storm,
+/// another process on the cores) could otherwise shut a situation out for
+/// good. Each refusal therefore moves the per-token costs a fifth of the way
+/// back toward their priors: after a few refusals the estimate fits the
+/// deadline again, the model runs, and what it measures then sets the estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CostModel {
+    /// Evaluation cost per prompt-tail token, µs.
+    pub tail_us: f64,
+    /// Cost per generated token, µs.
+    pub gen_us: f64,
+    gen_tokens: HashMap<String, f64>,
+}
+
+impl CostModel {
+    const TAIL_PRIOR_US: f64 = 4_000.0;
+    const GEN_PRIOR_US: f64 = 30_000.0;
+
+    /// The priors (measured on the development VM with SmolLM2; the first
+    /// requests correct them).
+    pub fn new() -> CostModel {
+        CostModel { tail_us: Self::TAIL_PRIOR_US, gen_us: Self::GEN_PRIOR_US, gen_tokens: HashMap::new() }
+    }
+
+    /// The predicted cost of `tail` tokens and the generation expected for `prefix`.
+    pub fn predict(&self, tail: usize, prefix: &str, generates: bool) -> Duration {
+        let generation =
+            if generates { self.gen_tokens.get(prefix).copied().unwrap_or(6.0) * self.gen_us } else { 0.0 };
+        Duration::from_micros((tail as f64 * self.tail_us + generation) as u64)
+    }
+
+    /// A request was refused on this estimate: decay toward the priors.
+    pub fn refused(&mut self) {
+        self.tail_us = 0.8 * self.tail_us + 0.2 * Self::TAIL_PRIOR_US.min(self.tail_us);
+        self.gen_us = 0.8 * self.gen_us + 0.2 * Self::GEN_PRIOR_US.min(self.gen_us);
+        for g in self.gen_tokens.values_mut() {
+            *g *= 0.8;
+        }
+    }
+
+    /// A tail was evaluated at `per_token_us`.
+    pub fn tail(&mut self, per_token_us: f64) {
+        self.tail_us = 0.8 * self.tail_us + 0.2 * per_token_us;
+    }
+
+    /// A token was generated in `us`.
+    pub fn generated_token(&mut self, us: f64) {
+        self.gen_us = 0.8 * self.gen_us + 0.2 * us;
+    }
+
+    /// A generation for `prefix` took `n` tokens.
+    pub fn generation(&mut self, prefix: &str, n: usize) {
+        let g = self.gen_tokens.entry(prefix.to_string()).or_insert(n as f64);
+        *g = 0.7 * *g + 0.3 * n as f64;
+    }
+}
+
+impl Default for CostModel {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 /// Marks the end of the user prefix in the rendered chat; never part of a prompt.
@@ -199,9 +263,7 @@ impl LlamaEngine {
             cfg,
             cache: HashMap::new(),
             current: None,
-            tail_us_per_token: 4_000.0,
-            gen_us_per_token: 30_000.0,
-            gen_tokens: HashMap::new(),
+            cost: CostModel::new(),
             hits: 0,
             misses: 0,
         })
@@ -322,17 +384,13 @@ impl Engine for LlamaEngine {
         if n_prefix + tail_tokens.len() + self.cfg.max_tokens as usize >= self.cfg.context as usize {
             return Err(llama("prompt does not fit the context"));
         }
-        let expected_gen = self.gen_tokens.get(&rp).copied().unwrap_or(6.0);
-        let estimate = Duration::from_micros(
-            (tail_tokens.len() as f64 * self.tail_us_per_token + expected_gen * self.gen_us_per_token) as u64,
-        );
-        if Instant::now() + estimate > deadline {
+        if Instant::now() + self.cost.predict(tail_tokens.len(), &rp, true) > deadline {
+            self.cost.refused();
             return Err(EngineError::Deadline(started.elapsed()));
         }
         let t_tail = Instant::now();
         self.decode(&tail_tokens, n_prefix, true, Some((deadline, started)))?;
-        let per = t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64;
-        self.tail_us_per_token = 0.8 * self.tail_us_per_token + 0.2 * per;
+        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64);
         let mut sampler = LlamaSampler::chain_simple([
             LlamaSampler::grammar(self.model, grammar, "root").map_err(|e| llama(format!("grammar: {e:?}")))?,
             LlamaSampler::greedy(),
@@ -358,12 +416,11 @@ impl Engine for LlamaEngine {
             batch.add(tok, pos as i32, &[0], true).map_err(llama)?;
             let t_gen = Instant::now();
             self.ctx.decode(&mut batch).map_err(llama)?;
-            self.gen_us_per_token = 0.8 * self.gen_us_per_token + 0.2 * t_gen.elapsed().as_micros() as f64;
+            self.cost.generated_token(t_gen.elapsed().as_micros() as f64);
             pos += 1;
             idx = 0;
         }
-        let g = self.gen_tokens.entry(rp).or_insert(generated as f64);
-        *g = 0.7 * *g + 0.3 * generated as f64;
+        self.cost.generation(&rp, generated);
         Ok(Generation {
             text: String::from_utf8_lossy(&text).into_owned(),
             prompt_tokens: n_prefix + tail_tokens.len(),
@@ -406,14 +463,13 @@ impl Engine for LlamaEngine {
         if n_prefix + tail_tokens.len() + 1 >= self.cfg.context as usize {
             return Err(llama("prompt does not fit the context"));
         }
-        let estimate = Duration::from_micros((tail_tokens.len() as f64 * self.tail_us_per_token) as u64);
-        if Instant::now() + estimate > deadline {
+        if Instant::now() + self.cost.predict(tail_tokens.len(), &rp, false) > deadline {
+            self.cost.refused();
             return Err(EngineError::Deadline(started.elapsed()));
         }
         let t_tail = Instant::now();
         self.decode(&tail_tokens, n_prefix, true, Some((deadline, started)))?;
-        let per = t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64;
-        self.tail_us_per_token = 0.8 * self.tail_us_per_token + 0.2 * per;
+        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64);
         // The prefix's cached state no longer matches sequence 0 past the
         // prefix; the next request drops the tail (load_prefix) as usual.
         let logits = self.ctx.get_logits_ith(-1);
@@ -443,5 +499,38 @@ impl Engine for LlamaEngine {
     fn token_counts(&self, prefix: &str, tail: &str) -> (usize, usize) {
         let (rp, rt) = self.render(prefix, tail);
         (self.tokenize(&rp, true).len(), self.tokenize(&rt, false).len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn after_a_spike_the_estimate_recovers_and_the_model_runs_again() {
+        let mut c = CostModel::new();
+        let budget = Duration::from_millis(400);
+        // Warm: 2 ms per tail token, 10 ms per generated token, 4 tokens.
+        for _ in 0..20 {
+            c.tail(2_000.0);
+            c.generated_token(10_000.0);
+            c.generation("p", 4);
+        }
+        assert!(c.predict(50, "p", true) < budget);
+        // One spike: everything ten times slower, once.
+        for _ in 0..5 {
+            c.tail(60_000.0);
+            c.generated_token(300_000.0);
+        }
+        assert!(c.predict(50, "p", true) > budget, "the spike shuts requests out");
+        // Requests are refused on the estimate alone; each refusal decays it,
+        // and within a few the model is allowed to run again.
+        let mut refusals = 0;
+        while c.predict(50, "p", true) > budget {
+            c.refused();
+            refusals += 1;
+            assert!(refusals < 30, "never recovers: {c:?}");
+        }
+        assert!(refusals >= 1);
     }
 }
