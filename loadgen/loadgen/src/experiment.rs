@@ -114,8 +114,12 @@ pub struct ExperimentArgs {
     #[arg(long, default_value_t = 2000)]
     train_episodes: usize,
     /// Advised episodes per training map that fill each advised cell's RAG store first.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 3)]
     store_episodes: usize,
+    /// Advised episodes per training map, with the filled store, on whose
+    /// oracle-labelled decisions the model's margin thresholds are calibrated.
+    #[arg(long, default_value_t = 2)]
+    calibration_episodes: usize,
     /// Q+LLM with one lever removed at a time (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
     ablations: Vec<Ablation>,
@@ -165,6 +169,7 @@ impl ExperimentArgs {
         self.episodes = self.episodes.min(2);
         self.train_episodes = self.train_episodes.min(20);
         self.store_episodes = self.store_episodes.min(1);
+        self.calibration_episodes = self.calibration_episodes.min(1);
         self.ablation_episodes = self.ablation_episodes.min(1);
         self.curve_episodes = self.curve_episodes.min(4);
         self.curve_block = self.curve_block.min(2);
@@ -432,32 +437,21 @@ impl Plan {
         if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
             self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
             let label = v.calibrate || v.oracle_examples;
-            let mut decisions = Vec::new();
-            for (i, map) in self.a.train_maps.clone().iter().enumerate() {
-                let q_table = self.table_copy(trained, &v, &format!("store-{i}"))?;
-                let run = sim::run(&SimOptions {
-                    method: v.method,
-                    episodes: v.store_episodes,
-                    q_table,
-                    seed: self.a.seed + 2000 + i as u64,
-                    service_config: v.service.clone(),
-                    controller: v.controller,
-                    oracle: label.then(Default::default),
-                    ..self.base(map, scenario, work.clone())?
-                })?;
-                decisions.extend(run.decisions);
-            }
-            if !decisions.is_empty() {
-                write_jsonl(
-                    &self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))),
-                    &decisions,
-                )?;
-            }
+            let decisions = self.training_runs(&v, scenario, trained, &work, v.store_episodes, 2000, label)?;
+            write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
             if v.oracle_examples {
                 let n = import_oracle_examples(&work, &decisions)?;
                 self.say(format!("{cell}: {n} oracle-labelled examples into its store"));
             }
-            if v.calibrate {
+            if v.calibrate && self.a.calibration_episodes > 0 {
+                // Calibrated on the model as it will be measured: with the filled store.
+                let n = self.a.calibration_episodes;
+                self.say(format!("{cell}: calibrating, {n} episodes per training map"));
+                let decisions = self.training_runs(&v, scenario, trained, &work, n, 2500, true)?;
+                write_jsonl(
+                    &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
+                    &decisions,
+                )?;
                 let cal = calibrate(&decisions, 5);
                 for c in &cal {
                     v.service.llm.min_margin.insert(c.situation.to_string(), c.threshold);
@@ -498,6 +492,38 @@ impl Plan {
             self.reports.entry(cell.clone()).or_default().push(run.report);
         }
         Ok(())
+    }
+
+    /// `episodes` advised episodes on every training map (seeds from
+    /// `seed_base`), in the cell's store; their decisions, oracle-labelled
+    /// when `label`.
+    #[allow(clippy::too_many_arguments)]
+    fn training_runs(
+        &self,
+        v: &Variant,
+        scenario: ScenarioArg,
+        trained: &Option<PathBuf>,
+        work: &Path,
+        episodes: usize,
+        seed_base: u64,
+        label: bool,
+    ) -> anyhow::Result<Vec<crate::decisions::DecisionRecord>> {
+        let mut decisions = Vec::new();
+        for (i, map) in self.a.train_maps.iter().enumerate() {
+            let q_table = self.table_copy(trained, v, &format!("train-{i}"))?;
+            let run = sim::run(&SimOptions {
+                method: v.method,
+                episodes,
+                q_table,
+                seed: self.a.seed + seed_base + i as u64,
+                service_config: v.service.clone(),
+                controller: v.controller,
+                oracle: label.then(Default::default),
+                ..self.base(map, scenario, work.to_path_buf())?
+            })?;
+            decisions.extend(run.decisions);
+        }
+        Ok(decisions)
     }
 
     /// The Q+LLM cell's median model latency, ms (for the rules-delayed ablation).

@@ -186,15 +186,18 @@ struct ReplayArgs {
     corrupt_seed: u64,
 }
 
-/// The service config: the given file, or the defaults; the default model path
-/// is made absolute against the repository when it exists there.
+/// The service config: the given file, or the defaults. A relative model path
+/// that does not exist from the working directory is looked up in the checkout
+/// the running binary was built in (`<checkout>/target/debug/loadgen`), never
+/// in a path compiled into the binary: an installed loadgen uses the path as
+/// configured.
 pub(crate) fn service_config(path: Option<&Path>) -> anyhow::Result<Config> {
     let mut c = Config::load_or_default(path).context("service config")?;
     let model = PathBuf::from(&c.llm.model);
     if model.is_relative() && !model.exists() {
-        let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..").join(&model);
-        if repo.exists() {
-            c.llm.model = repo.canonicalize().unwrap_or(repo).display().to_string();
+        let checkout = std::env::current_exe().ok().and_then(|e| Some(e.parent()?.parent()?.parent()?.to_path_buf()));
+        if let Some(candidate) = checkout.map(|d| d.join(&model)).filter(|p| p.is_file()) {
+            c.llm.model = candidate.canonicalize().unwrap_or(candidate).display().to_string();
         }
     }
     Ok(c)

@@ -30,7 +30,7 @@
 //!
 //! ## Speed
 //! `World::sense` + `World::step` allocate nothing (the `alloc` test counts);
-//! the test `sense_and_step_timing` prints their cost. Measured on the 2-core
+//! the benchmark `cargo bench -p hybridnav-benches --bench sim` measures them. Measured on the 2-core
 //! development VM in release: ≈ 2 µs per 10 ms step on a BARN map, the
 //! firmware's `Controller::step` included (≈ 5000× real time); the ray casting
 //! of `sense` is most of it (≈ 1.1 µs for 15 rays of up to 2 m).

@@ -301,11 +301,17 @@ fn barn_dev_maps_load() {
     }
 }
 
+/// The development maps in the repository are the shared ones, cell for cell.
+/// The shared copy sits beside the checkout (`../shared/maps/barn-dev`); where
+/// it is absent the test says so and passes, unless `HYBRIDNAV_REQUIRE_SHARED=1`
+/// demands it (then a missing copy fails).
 #[test]
 fn barn_in_repo_copy_matches_shared() {
-    let shared = Path::new("/work/shared/maps/barn-dev");
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/barn-dev");
     if !shared.exists() {
-        eprintln!("{} absent: nothing to compare", shared.display());
+        let required = std::env::var("HYBRIDNAV_REQUIRE_SHARED").is_ok_and(|v| v == "1");
+        assert!(!required, "{} missing and HYBRIDNAV_REQUIRE_SHARED=1", shared.display());
+        eprintln!("SKIPPED: {} absent, nothing to compare against", shared.display());
         return;
     }
     for n in BARN {

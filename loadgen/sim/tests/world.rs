@@ -11,7 +11,6 @@ use hybridnav_sim::world::{GOAL_TOLERANCE_M, TIMEOUT_S, episode_seed};
 use hybridnav_sim::{Point, Pose, Scenario, StartGoal, World, WorldConfig};
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
 
 const DT: f64 = 0.01;
 const FORWARD: MotorCommand = MotorCommand { left: 1.0, right: 1.0 };
@@ -199,49 +198,4 @@ fn bad_worlds_are_refused() {
     c.robot.track_m = 0.0;
     let e = World::with_config(open_field(), Pose::new(1.0, 1.0, 0.0), Point::new(2.0, 2.0), Scenario::Static, 1, c);
     assert!(e.unwrap_err().to_string().contains("track"));
-}
-
-/// Reports the cost of 10 000 sense + step calls (never asserts on it). Run with
-/// `cargo test -p hybridnav-sim --release --test world sense_and_step_timing -- --nocapture`.
-#[test]
-fn sense_and_step_timing() {
-    let (map, sg) = barn(31);
-    let n = 10_000u32;
-    for scenario in [Scenario::Static, Scenario::Dynamic] {
-        let mut w = World::new(map.clone(), sg.start, sg.goal, scenario, 7).unwrap();
-        let mut ctl = Controller::new(ControllerConfig::default(), PolicyKind::QLearning, 7);
-        // World only, with a fixed gentle arc so the robot roams.
-        let t0 = Instant::now();
-        for k in 0..n {
-            let readings = w.sense();
-            std::hint::black_box(&readings);
-            let cmd = if k % 400 < 300 { FORWARD } else { MotorCommand { left: 0.3, right: 1.0 } };
-            if w.step(cmd, DT).end().is_some() {
-                w.reset(u64::from(k));
-            }
-        }
-        let world_only = t0.elapsed();
-        // With the firmware controller in the loop.
-        w.reset(7);
-        let t0 = Instant::now();
-        let mut episodes = 0;
-        for k in 0..n {
-            let readings = w.sense();
-            let motor = ctl.step(&readings, (u64::from(k) + 1) * 10_000).motor;
-            if let Some(end) = w.step(motor, DT).end() {
-                std::hint::black_box(ctl.end_episode(end, (u64::from(k) + 1) * 10_000));
-                episodes += 1;
-                w.reset(u64::from(k));
-            }
-        }
-        let with_fw = t0.elapsed();
-        let per = |d: std::time::Duration| d.as_secs_f64() * 1e6 / f64::from(n);
-        eprintln!(
-            "{scenario:?}: sense+step {:.2} µs/step; with the firmware step {:.2} µs/step ({episodes} episode ends); \
-             {:.0}× real time",
-            per(world_only),
-            per(with_fw),
-            10_000.0 / per(with_fw),
-        );
-    }
 }
