@@ -20,7 +20,7 @@ help:
 	@echo "make firmware-qemu  run the firmware under QEMU, report instructions per step"
 	@echo "make experiment     the paper's experiment, full profile (docs/results/; under 2 h on 2 cores)"
 	@echo "make experiment-quick  its smoke profile (a minute)"
-	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=1500)"
+	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=2000)"
 	@echo "make readme-check   every command above from a clean clone, quick forms"
 
 deps:
@@ -58,7 +58,7 @@ experiment: deps model build
 experiment-quick: deps model build
 	$(BIN)/loadgen experiment --quick --out out/experiment-quick
 
-EPISODES ?= 1500
+EPISODES ?= 2000
 train-dqn: deps build
 	$(BIN)/loadgen train-dqn --episodes $(EPISODES) --out out/dqn/dqn-trained.bin
 

@@ -41,9 +41,14 @@ const HEADER: usize = 24;
 /// Blob flag: the weights were trained (not set by hand).
 pub const FLAG_TRAINED: u8 = 1;
 
+/// The blob the firmware ships: `dqn-trained-v1`, a 9-16-16-4 network trained
+/// in the simulator on the training maps (`loadgen train-dqn`; command, seed,
+/// time and learning curve in docs/experiment.md). Its header says it was trained.
+pub static DEFAULT_BLOB: &[u8] = include_bytes!("../blobs/dqn-trained-v1.bin");
+
 /// The hand-set reactive network (see `examples/write_reactive_blob.rs`): not
-/// trained, kept as the baseline a trained blob must beat.
-pub static DEFAULT_BLOB: &[u8] = include_bytes!("../blobs/dqn-reactive-v1.bin");
+/// trained, the baseline a trained blob is compared with.
+pub static REACTIVE_BLOB: &[u8] = include_bytes!("../blobs/dqn-reactive-v1.bin");
 
 /// Why a blob was rejected.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -378,9 +383,18 @@ mod tests {
     }
 
     #[test]
-    fn the_shipped_blob_loads_and_reacts() {
+    fn the_shipped_blob_is_the_trained_one_and_says_so() {
         let mlp = Mlp::from_blob(DEFAULT_BLOB).unwrap();
-        assert_eq!(mlp.name(), "reactive-v1");
+        assert_eq!((mlp.name(), mlp.trained(), mlp.widths()), ("dqn-trained-v1", true, &[9, 16, 16, 4][..]));
+        let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(d, 2000, Some(b), Action::Forward))).0;
+        // What it learned: open road with the goal ahead, drive.
+        assert_eq!(act([2000, 2000, 2000], 0.0), Action::Forward);
+    }
+
+    #[test]
+    fn the_hand_set_blob_loads_and_reacts() {
+        let mlp = Mlp::from_blob(REACTIVE_BLOB).unwrap();
+        assert_eq!((mlp.name(), mlp.trained()), ("reactive-v1", false));
         let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(d, 2000, Some(b), Action::Forward))).0;
         // Open space, goal ahead: forward.
         assert_eq!(act([2000, 2000, 2000], 0.0), Action::Forward);

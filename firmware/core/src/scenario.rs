@@ -17,8 +17,12 @@
 //!
 //! ## The script
 //!
-//! Two phases, each with a fresh controller: Q-learning (seed [`Q_SEED`]), then the
-//! shipped DQN blob ([`crate::dqn::DEFAULT_BLOB`], seed [`DQN_SEED`]). Each phase is a
+//! Three phases, each with a fresh controller: Q-learning (seed [`Q_SEED`]), the
+//! shipped (trained) DQN blob ([`crate::dqn::DEFAULT_BLOB`], seed [`DQN_SEED`]),
+//! whose inference cost is what the board pays, and the hand-set blob
+//! ([`crate::dqn::REACTIVE_BLOB`]) on the same segments, whose outputs are
+//! designed to be flat in the navigation segment, so that a DQN
+//! NavigationOptimization trigger is covered whatever a training learned. Each phase is a
 //! list of segments (see [`Q_SEGMENTS`], [`DQN_SEGMENTS`]): open space; a wall
 //! 60 mm ahead (HighRiskAvoidance, and the first advice, `Forward`, is refused by the
 //! shield); open space with no progress (DeadlockResolution); a Medium front reading
@@ -63,7 +67,7 @@
 use crate::config::ControllerConfig;
 use crate::controller::{Controller, EpisodeEnd, GoalFix, MotorCommand, PolicyKind, Reading, Readings, SensorFault};
 use crate::discretise::N_STATES;
-use crate::dqn::{DEFAULT_BLOB, Mlp};
+use crate::dqn::{DEFAULT_BLOB, Mlp, REACTIVE_BLOB};
 use heapless::{Deque, Vec};
 use hybridnav_protocol::{
     Action, Advice, AdviceSource, Decoder, DecoderStats, FIRMWARE_VERSION, FRAME_CRC, Heartbeat, MAX_WIRE_LEN,
@@ -309,8 +313,10 @@ pub struct Report {
     pub dqn_blob_ok: bool,
     /// The Q-learning phase.
     pub q: PhaseReport,
-    /// The DQN phase.
+    /// The DQN phase (the shipped, trained blob).
     pub dqn: PhaseReport,
+    /// The DQN phase with the hand-set blob.
+    pub dqn_handset: PhaseReport,
 }
 
 /// Number of entries of [`Report::checks`].
@@ -353,7 +359,7 @@ impl Report {
             ("dqn:inference_steps", d.agent_steps > 100),
             ("dqn:trigger:high_risk_avoidance", t(d, Situation::HighRiskAvoidance)),
             ("dqn:trigger:deadlock_resolution", t(d, Situation::DeadlockResolution)),
-            ("dqn:trigger:navigation_optimization", t(d, Situation::NavigationOptimization)),
+            ("dqn-handset:trigger:navigation_optimization", t(&self.dqn_handset, Situation::NavigationOptimization)),
             ("dqn:trigger:adaptive_speed", t(d, Situation::AdaptiveSpeed)),
             ("dqn:no_q_only_situations", q_only_in_dqn == 0),
             ("dqn:table_untouched", d.learned_entries == 0),
@@ -942,17 +948,20 @@ pub fn run<P: Probe>(probe: &mut P) -> Report {
     let mut bytes = 0;
     let mut c = Controller::new(config(), PolicyKind::QLearning, Q_SEED);
     rep.q = run_phase(&mut c, Q_SEGMENTS, Policy::QLearning, probe, &mut actions, &mut frames, &mut bytes);
-    match Mlp::from_blob(DEFAULT_BLOB) {
-        Ok(mlp) => {
+    match (Mlp::from_blob(DEFAULT_BLOB), Mlp::from_blob(REACTIVE_BLOB)) {
+        (Ok(mlp), Ok(handset)) => {
             rep.dqn_blob_ok = true;
             let mut c = Controller::new(config(), PolicyKind::Dqn(mlp), DQN_SEED);
             rep.dqn = run_phase(&mut c, DQN_SEGMENTS, Policy::Dqn, probe, &mut actions, &mut frames, &mut bytes);
+            let mut c = Controller::new(config(), PolicyKind::Dqn(handset), DQN_SEED);
+            rep.dqn_handset =
+                run_phase(&mut c, DQN_SEGMENTS, Policy::Dqn, probe, &mut actions, &mut frames, &mut bytes);
         }
-        Err(_) => rep.dqn_blob_ok = false,
+        _ => rep.dqn_blob_ok = false,
     }
     rep.actions_digest = actions.0;
     rep.frames_digest = frames.0;
-    rep.steps = rep.q.steps + rep.dqn.steps;
+    rep.steps = rep.q.steps + rep.dqn.steps + rep.dqn_handset.steps;
     rep.frame_bytes = bytes;
     rep
 }

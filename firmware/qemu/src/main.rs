@@ -306,12 +306,16 @@ fn micro(out: &mut Out, c: &mut Counter) {
         black_box(dqn_inputs(black_box([400, 300, 350]), 2000, black_box(None), Action::Left));
     });
     let _ = writeln!(out, "micro: dqn_inputs (no bearing)          {n:>6} instructions");
-    if let Ok(mlp) = hybridnav_firmware::Mlp::from_blob(DEFAULT_BLOB) {
-        let x = black_box(dqn_inputs([400, 300, 350], 2000, Some(0.3), Action::Left));
-        let n = c.measure(|| {
-            black_box(black_box(&mlp).forward(&x));
-        });
-        let _ = writeln!(out, "micro: Mlp::forward 9-8-4               {n:>6} instructions");
+    for (label, blob) in
+        [("trained 9-16-16-4 (shipped)", DEFAULT_BLOB), ("hand-set 9-8-4", hybridnav_firmware::dqn::REACTIVE_BLOB)]
+    {
+        if let Ok(mlp) = hybridnav_firmware::Mlp::from_blob(blob) {
+            let x = black_box(dqn_inputs([400, 300, 350], 2000, Some(0.3), Action::Left));
+            let n = c.measure(|| {
+                black_box(black_box(&mlp).forward(&x));
+            });
+            let _ = writeln!(out, "micro: Mlp::forward {label:<28} {n:>6} instructions ({} weights)", mlp.params());
+        }
     }
     let t = black_box(Message::Telemetry(Telemetry {
         seq: 1234,
@@ -362,7 +366,11 @@ fn main() -> ! {
         passed &= ok;
         let _ = writeln!(out, "check {} {name}", if ok { "ok" } else { "FAILED" });
     }
-    for (phase, pr, segs) in [("q", &r.q, scenario::Q_SEGMENTS), ("dqn", &r.dqn, scenario::DQN_SEGMENTS)] {
+    for (phase, pr, segs) in [
+        ("q", &r.q, scenario::Q_SEGMENTS),
+        ("dqn", &r.dqn, scenario::DQN_SEGMENTS),
+        ("dqn-handset", &r.dqn_handset, scenario::DQN_SEGMENTS),
+    ] {
         for s in hybridnav_protocol::Situation::ALL {
             if pr.triggers[s.index()] == 0 {
                 continue;

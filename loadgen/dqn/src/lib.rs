@@ -109,7 +109,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            episodes: 1500,
+            episodes: 2000,
             seed: 9,
             hidden: vec![16, 16],
             gamma: 0.9,

@@ -359,6 +359,8 @@ struct Variant {
     calibrate: bool,
     /// Import the oracle's best answers of the store-filling decisions into the store.
     oracle_examples: bool,
+    /// A DQN blob other than the experiment's (the hand-set baseline).
+    dqn_blob: Option<PathBuf>,
 }
 
 /// Everything one experiment run shares.
@@ -373,11 +375,21 @@ struct Plan {
 
 impl Plan {
     fn base(&self, map: &Path, scenario: ScenarioArg, work_dir: PathBuf) -> anyhow::Result<SimOptions> {
+        self.base_with(map, scenario, work_dir, self.a.dqn_blob.clone())
+    }
+
+    fn base_with(
+        &self,
+        map: &Path,
+        scenario: ScenarioArg,
+        work_dir: PathBuf,
+        dqn_blob: Option<PathBuf>,
+    ) -> anyhow::Result<SimOptions> {
         let (start, goal) = start_goal(map, None, None)?;
         Ok(SimOptions {
             scenario,
             seed: self.a.seed,
-            dqn_blob: self.a.dqn_blob.clone(),
+            dqn_blob,
             ..SimOptions::new(map.to_path_buf(), start, goal, self.svc.clone(), work_dir)
         })
     }
@@ -471,7 +483,7 @@ impl Plan {
                 controller: v.controller,
                 oracle: (self.a.oracle && v.method.llm()).then(Default::default),
                 progress: true,
-                ..self.base(&map, scenario, work.clone())?
+                ..self.base_with(&map, scenario, work.clone(), v.dqn_blob.clone().or_else(|| self.a.dqn_blob.clone()))?
             })?;
             if self.a.maps.first() == Some(&map) {
                 let (start, goal) = start_goal(&map, None, None)?;
@@ -544,6 +556,7 @@ impl Plan {
             episodes: self.a.ablation_episodes,
             calibrate: true,
             oracle_examples: true,
+            dqn_blob: None,
         };
         match ab {
             Ablation::RulesDelayed => {
@@ -615,8 +628,9 @@ impl Plan {
     }
 }
 
-fn variants(a: &ExperimentArgs, svc: &Config) -> Vec<Variant> {
-    a.methods
+fn variants(a: &ExperimentArgs, svc: &Config) -> anyhow::Result<Vec<Variant>> {
+    let mut out: Vec<Variant> = a
+        .methods
         .iter()
         .map(|m| Variant {
             name: m.name().to_string(),
@@ -627,8 +641,29 @@ fn variants(a: &ExperimentArgs, svc: &Config) -> Vec<Variant> {
             episodes: a.episodes,
             calibrate: true,
             oracle_examples: true,
+            dqn_blob: None,
         })
-        .collect()
+        .collect();
+    // The trained DQN against the hand-set network it replaces, on the same worlds.
+    if a.methods.contains(&Method::Dqn) && a.dqn_blob.is_none() {
+        let p = a.out.join("tables/dqn-reactive-v1.bin");
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+        }
+        std::fs::write(&p, hybridnav_firmware::dqn::REACTIVE_BLOB).with_context(|| format!("cannot write {}", p.display()))?;
+        out.push(Variant {
+            name: "dqn-handset".into(),
+            method: Method::Dqn,
+            service: svc.clone(),
+            controller: ControllerConfig::default(),
+            store_episodes: 0,
+            episodes: a.episodes,
+            calibrate: false,
+            oracle_examples: false,
+            dqn_blob: Some(p),
+        });
+    }
+    Ok(out)
 }
 
 /// Puts the oracle's best answer of every labelled training decision into the
@@ -665,6 +700,7 @@ fn comparisons(plan: &Plan) -> Vec<Comparison> {
             ("dqn-llm", "dqn"),
             ("dqn-rules", "dqn"),
             ("dqn-llm", "dqn-rules"),
+            ("dqn", "dqn-handset"),
         ] {
             if let Some(c) = compare(&plan.rows, cell, against, *scenario, plan.a.seed) {
                 out.push(c);
@@ -732,11 +768,14 @@ fn markdown(
         a.store_episodes,
         a.seed
     );
-    let cols: Vec<Method> = a.methods.clone();
+    let mut cols: Vec<(String, Option<Method>)> = a.methods.iter().map(|m| (m.name().to_string(), Some(*m))).collect();
+    if cells.keys().any(|k| k.starts_with("dqn-handset/")) {
+        cols.push(("dqn-handset".into(), None));
+    }
     for scenario in &a.scenarios {
         let s = format!("{scenario:?}").to_lowercase();
         let _ = writeln!(md, "### {scenario:?}\n");
-        let header: Vec<&str> = cols.iter().map(|m| m.name()).collect();
+        let header: Vec<&str> = cols.iter().map(|(n, _)| n.as_str()).collect();
         let _ = writeln!(md, "| metric | {} |", header.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(cols.len()));
         type Fmt = fn(&Cell, Option<(f64, f64, f64, f64)>) -> String;
@@ -778,7 +817,9 @@ fn markdown(
         for (name, f) in metrics {
             let vals: Vec<String> = cols
                 .iter()
-                .map(|m| cells.get(&format!("{}/{s}", m.name())).map_or("–".into(), |c| f(c, paper(*m, *scenario))))
+                .map(|(n, m)| {
+                    cells.get(&format!("{n}/{s}")).map_or("–".into(), |c| f(c, m.and_then(|m| paper(m, *scenario))))
+                })
                 .collect();
             let _ = writeln!(md, "| {name} | {} |", vals.join(" | "));
         }
@@ -936,7 +977,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         } else {
             None
         };
-        for v in variants(&a, &svc) {
+        for v in variants(&a, &svc)? {
             plan.run_variant(&v, *scenario, &trained)?;
         }
         for ab in &a.ablations {

@@ -20,7 +20,7 @@ pub struct TrainDqnArgs {
     #[arg(long, value_delimiter = ',', default_value = TRAIN_MAPS)]
     maps: Vec<PathBuf>,
     /// Training episodes (cycling over maps × {static, dynamic}).
-    #[arg(long, default_value_t = 1500)]
+    #[arg(long, default_value_t = 2000)]
     episodes: usize,
     /// Seed.
     #[arg(long, default_value_t = 9)]
