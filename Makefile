@@ -53,7 +53,7 @@ demo: deps model build
 
 # The full profile of docs/results/ (see docs/experiment.md for the command it runs).
 experiment: deps model build
-	$(BIN)/loadgen experiment --out out/experiment --ablations rules-delayed,no-anytime,permanent-params,no-facts,reward-labels,empty-store,generate,no-calibration,no-oracle-examples --curve-episodes 100
+	$(BIN)/loadgen experiment --out out/experiment --oracle --ablations rules-delayed,no-anytime,permanent-params,no-facts,reward-labels,empty-store,no-calibration --ablation-episodes 4 --curve-episodes 60
 
 experiment-quick: deps model build
 	$(BIN)/loadgen experiment --quick --out out/experiment-quick

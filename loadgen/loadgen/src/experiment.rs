@@ -126,6 +126,9 @@ pub struct ExperimentArgs {
     /// Measured episodes per map of each ablation cell.
     #[arg(long, default_value_t = 6)]
     ablation_episodes: usize,
+    /// Scenarios the ablations run in.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "dynamic")]
+    ablation_scenarios: Vec<ScenarioArg>,
     /// Rules delayed by this much, ms; 0: by the Q+LLM cell's measured median
     /// trigger-to-final latency (or 400 ms if it did not run).
     #[arg(long, default_value_t = 0)]
@@ -166,6 +169,7 @@ impl ExperimentArgs {
         self.maps.truncate(1);
         self.methods = vec![Method::Q, Method::QLlm];
         self.scenarios = vec![ScenarioArg::Static];
+        self.ablation_scenarios = vec![ScenarioArg::Static];
         self.episodes = self.episodes.min(2);
         self.train_episodes = self.train_episodes.min(20);
         self.store_episodes = self.store_episodes.min(1);
@@ -483,7 +487,12 @@ impl Plan {
                 controller: v.controller,
                 oracle: (self.a.oracle && v.method.llm()).then(Default::default),
                 progress: true,
-                ..self.base_with(&map, scenario, work.clone(), v.dqn_blob.clone().or_else(|| self.a.dqn_blob.clone()))?
+                ..self.base_with(
+                    &map,
+                    scenario,
+                    work.clone(),
+                    v.dqn_blob.clone().or_else(|| self.a.dqn_blob.clone()),
+                )?
             })?;
             if self.a.maps.first() == Some(&map) {
                 let (start, goal) = start_goal(&map, None, None)?;
@@ -650,7 +659,8 @@ fn variants(a: &ExperimentArgs, svc: &Config) -> anyhow::Result<Vec<Variant>> {
         if let Some(d) = p.parent() {
             std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
         }
-        std::fs::write(&p, hybridnav_firmware::dqn::REACTIVE_BLOB).with_context(|| format!("cannot write {}", p.display()))?;
+        std::fs::write(&p, hybridnav_firmware::dqn::REACTIVE_BLOB)
+            .with_context(|| format!("cannot write {}", p.display()))?;
         out.push(Variant {
             name: "dqn-handset".into(),
             method: Method::Dqn,
@@ -980,7 +990,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         for v in variants(&a, &svc)? {
             plan.run_variant(&v, *scenario, &trained)?;
         }
-        for ab in &a.ablations {
+        for ab in a.ablations.iter().filter(|_| a.ablation_scenarios.contains(scenario)) {
             let v = plan.ablation(*ab, *scenario);
             plan.run_variant(&v, *scenario, &trained)?;
         }

@@ -455,6 +455,15 @@ struct Played {
     tracker: EpisodeTracker,
 }
 
+/// A snapshot at a trigger, for the oracle.
+struct Fork {
+    trigger: hybridnav_protocol::Trigger,
+    ctl: Controller<'static>,
+    world: World,
+    motor: hybridnav_firmware::MotorCommand,
+    now_us: u64,
+}
+
 /// Everything a running simulation holds.
 struct Rig<'o> {
     o: &'o SimOptions,
@@ -463,6 +472,7 @@ struct Rig<'o> {
     services: Option<Services>,
     recorder: Option<Recorder>,
     g: Gathered,
+    forks: Vec<Fork>,
 }
 
 impl Rig<'_> {
@@ -515,17 +525,18 @@ impl Rig<'_> {
             self.g.lat.record("controller_step", t0.elapsed());
             let (motor, trigger, frames) = (out.motor, out.events.trigger, out.frames.to_vec());
             // The oracle forks here: the controller after this step, the world
-            // before it moves.
-            let label = match (&self.o.oracle, trigger) {
-                (Some(opts), Some(_)) => trigger_in(&frames).and_then(|t| {
-                    oracle::label_trigger(&self.ctl, &self.world, motor, next_us, &t, opts).map(|l| (t.id, l))
-                }),
-                _ => None,
-            };
-            self.send(frames)?;
-            if let (Some((id, l)), Some(s)) = (label, self.services.as_mut()) {
-                s.link.decisions.oracle(id, l);
+            // before it moves. The rollouts run after the run (`label_forks`),
+            // so that they never take the cores from the model while it answers.
+            if let (Some(_), Some(_), Some(t)) = (&self.o.oracle, trigger, trigger_in(&frames)) {
+                self.forks.push(Fork {
+                    trigger: t,
+                    ctl: self.ctl.clone(),
+                    world: self.world.clone(),
+                    motor,
+                    now_us: next_us,
+                });
             }
+            self.send(frames)?;
             let res = self.world.step(motor, 0.01);
             let pose = self.world.pose();
             tracker.record(res.time_s, pose);
@@ -585,6 +596,16 @@ impl Rig<'_> {
 
     fn link_stats(&self) -> LinkStats {
         self.services.as_ref().map(|s| s.link.stats).unwrap_or_default()
+    }
+
+    /// Rolls out every fork's candidates and attaches the labels.
+    fn label_forks(&mut self) {
+        let (Some(opts), Some(s)) = (&self.o.oracle, self.services.as_mut()) else { return };
+        for f in self.forks.drain(..) {
+            if let Some(l) = oracle::label_trigger(&f.ctl, &f.world, f.motor, f.now_us, &f.trigger, opts) {
+                s.link.decisions.oracle(f.trigger.id, l);
+            }
+        }
     }
 
     /// Lets answers still on their way arrive, so they are counted.
@@ -676,7 +697,7 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
     let services = if o.method.llm() { Some(start_services(o)?) } else { None };
     let meta = [("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())];
     let recorder = o.record.as_ref().map(|p| Recorder::create(p, &meta)).transpose()?;
-    let mut rig = Rig { o, world, ctl, services, recorder, g: Gathered::default() };
+    let mut rig = Rig { o, world, ctl, services, recorder, g: Gathered::default(), forks: Vec::new() };
     let total = o.train_episodes + o.episodes;
     let bar = progress_bar(o, total);
     for ep in 0..total {
@@ -701,6 +722,7 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
         b.finish_and_clear();
     }
     rig.drain();
+    rig.label_forks();
     if let Some(r) = rig.recorder.take() {
         r.finish()?;
     }
