@@ -80,16 +80,18 @@ pub fn print_summary(reports: &[&SimReport]) {
         "advice model/fallback/rules",
         reports.iter().map(|r| format!("{} / {} / {}", r.advice_llm, r.advice_fallback, r.advice_rules)).collect(),
     );
-    row(
-        "trigger->advice p50/p99",
-        reports
-            .iter()
-            .map(|r| match r.latency_us.get("trigger_to_advice") {
-                Some(s) if s.count > 0 => format!("{} / {} ms", s.p50 / 1000, s.p99 / 1000),
-                _ => "-".into(),
-            })
-            .collect(),
-    );
+    for (name, path) in [("first answer p50/p99", "trigger_to_advice"), ("final answer p50/p99", "trigger_to_final")] {
+        row(
+            name,
+            reports
+                .iter()
+                .map(|r| match r.latency_us.get(path) {
+                    Some(s) if s.count > 0 => format!("{} / {} ms", s.p50 / 1000, s.p99 / 1000),
+                    _ => "-".into(),
+                })
+                .collect(),
+        );
+    }
     row(
         "sim speed (x real time)",
         reports.iter().map(|r| format!("{:.0}", r.timing.get("speedup").copied().unwrap_or(0.0))).collect(),
