@@ -608,6 +608,11 @@ impl Plan {
             let _ = std::fs::remove_dir_all(&work);
             let mut eps: Vec<EpisodeRecord> = Vec::new();
             let mut k = 0usize;
+            // The model as calibrated for the static Q+LLM cell, when it ran.
+            let mut service = self.svc.clone();
+            for c in self.calibrations.get("q-llm/static").into_iter().flatten() {
+                service.llm.min_margin.insert(c.situation.to_string(), c.threshold);
+            }
             while eps.len() < self.a.curve_episodes {
                 let map = &self.a.maps[k % self.a.maps.len()];
                 let n = self.a.curve_block.min(self.a.curve_episodes - eps.len());
@@ -616,6 +621,7 @@ impl Plan {
                     episodes: n,
                     q_table: Some(table.clone()),
                     seed: self.a.seed + 3000 + k as u64,
+                    service_config: service.clone(),
                     ..self.base(map, ScenarioArg::Static, work.clone())?
                 })?;
                 eps.extend(r.report.per_episode);
