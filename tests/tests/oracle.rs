@@ -45,6 +45,19 @@ fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
     // A trigger in the last steps of an episode may end with it before its
     // rollouts can run; every other one is labelled.
     assert!(labelled + 2 >= lines.len(), "{labelled} of {}", lines.len());
+    // `loadgen oracle` reads the file back: the counts, and one row per
+    // situation with labelled decisions, giving how many.
+    let sum = Command::new(&loadgen).arg("oracle").arg(&out).output().unwrap();
+    let text = String::from_utf8_lossy(&sum.stdout);
+    assert!(sum.status.success(), "{text}{}", String::from_utf8_lossy(&sum.stderr));
+    assert!(text.starts_with(&format!("{} decisions, {labelled} oracle-labelled", lines.len())), "{text}");
+    let mut per: std::collections::BTreeMap<&str, usize> = Default::default();
+    for d in lines.iter().filter(|d| d["oracle"].is_object()) {
+        *per.entry(d["situation"].as_str().unwrap()).or_default() += 1;
+    }
+    for (s, n) in &per {
+        assert!(text.lines().any(|l| l.starts_with(&format!("| {s} | {n} |"))), "{s}: {n} labelled, not in\n{text}");
+    }
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     let by = r["advice_by_situation"].as_object().unwrap();
     assert!(by.values().any(|s| s["oracle"]["rules"]["n"].as_u64().unwrap_or(0) > 0), "{r}");

@@ -26,7 +26,7 @@ use std::collections::BTreeMap;
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Calibration {
     /// Situation name.
-    pub situation: &'static str,
+    pub situation: String,
     /// Labelled decisions with both answers among the candidates.
     pub decisions: usize,
     /// Of which the model answered otherwise than the rules.
@@ -45,14 +45,14 @@ pub struct Calibration {
 
 /// Calibrates every situation that has labelled decisions.
 pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration> {
-    let mut by: BTreeMap<&'static str, Vec<(Option<f32>, f32)>> = BTreeMap::new();
-    let mut overrides: BTreeMap<&'static str, (usize, usize)> = BTreeMap::new();
+    let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> = BTreeMap::new();
+    let mut overrides: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     for r in records {
         let (Some(rules), Some(model)) = (r.regrets().0, r.regrets().1) else { continue };
         let gain = rules - model;
-        by.entry(r.situation).or_default().push((r.model_margin, gain));
+        by.entry(r.situation.clone()).or_default().push((r.model_margin, gain));
         if r.model_advice != r.rules_advice {
-            let o = overrides.entry(r.situation).or_default();
+            let o = overrides.entry(r.situation.clone()).or_default();
             o.0 += 1;
             o.1 += usize::from(gain > 0.0);
         }
@@ -78,7 +78,7 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration
             } else {
                 (MARGIN_NEVER, 0, 0.0)
             };
-            let (o, h) = overrides.get(situation).copied().unwrap_or((0, 0));
+            let (o, h) = overrides.get(&situation).copied().unwrap_or((0, 0));
             Calibration {
                 situation,
                 decisions: n,
@@ -103,13 +103,13 @@ mod tests {
         let best = rules_score.max(model_score);
         DecisionRecord {
             trigger_id: 1,
-            situation: "high_risk_avoidance",
+            situation: "high_risk_avoidance".into(),
             sim_us: 0,
             episode: 0,
             rules: None,
             answer: None,
             answer_source: None,
-            applied: "llm",
+            applied: "llm".into(),
             applied_advice: None,
             overrode_rules: false,
             horizon: None,

@@ -13,7 +13,7 @@ use crate::oracle::OracleLabel;
 use hybridnav_firmware::horizon::{LabelRules, label, score};
 use hybridnav_protocol::{Advice, AdviceSource, Horizon, HorizonEnd, Trigger};
 use hybridnav_sim::metrics::{Estimate, mean_interval, wilson_interval};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 
 /// A compact, human-readable statement of what an advice asks.
@@ -37,13 +37,14 @@ pub fn describe(a: &Advice) -> String {
     parts.join(" ")
 }
 
-/// What became of one trigger.
-#[derive(Debug, Clone, Serialize)]
+/// What became of one trigger (one line of `--decisions`; read back by
+/// `loadgen oracle`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DecisionRecord {
     /// Trigger id.
     pub trigger_id: u32,
     /// Its situation.
-    pub situation: &'static str,
+    pub situation: String,
     /// Simulated MCU time of the trigger, µs.
     pub sim_us: u64,
     /// The episode (index among all episodes) it fired in.
@@ -53,9 +54,9 @@ pub struct DecisionRecord {
     /// The final (or only) answer and its source.
     pub answer: Option<String>,
     /// Its source.
-    pub answer_source: Option<&'static str>,
+    pub answer_source: Option<String>,
     /// Source of the advice that was driven (see the module docs).
-    pub applied: &'static str,
+    pub applied: String,
     /// What the driven advice asked.
     pub applied_advice: Option<String>,
     /// A final answer other than the provisional one was driven.
@@ -68,7 +69,7 @@ pub struct DecisionRecord {
     /// Its score (the horizon's return).
     pub score: Option<f32>,
     /// How the horizon ended: `elapsed`, `goal`, `collision`, `timeout`.
-    pub end: Option<&'static str>,
+    pub end: Option<String>,
     /// The rule-based advisor's answer to this trigger (computed here, whether
     /// or not the rules answered it).
     pub rules_advice: Option<String>,
@@ -79,7 +80,7 @@ pub struct DecisionRecord {
     /// The model's log-probability margin of its choice (candidate scoring).
     pub model_margin: Option<f32>,
     /// Why the fallback gave the final answer, if it did (`deadline`, `margin`, …).
-    pub fallback_reason: Option<&'static str>,
+    pub fallback_reason: Option<String>,
     /// The trigger itself.
     #[serde(skip)]
     pub trigger: Option<Trigger>,
@@ -127,7 +128,7 @@ pub struct SituationSummary {
     /// Of which a horizon came back.
     pub measured: Tally,
     /// By the source of the advice driven.
-    pub by_applied: BTreeMap<&'static str, Tally>,
+    pub by_applied: BTreeMap<String, Tally>,
     /// The model overruled the rules (a final answer with other content was driven).
     pub overrides: Tally,
     /// The model agreed with the rules (anytime: a confirming final answer).
@@ -149,7 +150,7 @@ pub struct Judged {
 }
 
 impl Judged {
-    fn of(regrets: &[f32], tolerance: f32) -> Judged {
+    pub(crate) fn of(regrets: &[f32], tolerance: f32) -> Judged {
         let agree = regrets.iter().filter(|r| **r <= tolerance).count();
         let xs: Vec<f64> = regrets.iter().map(|r| f64::from(*r)).collect();
         Judged { n: regrets.len(), agreement: wilson_interval(agree, regrets.len()), regret: mean_interval(&xs) }
@@ -169,6 +170,50 @@ pub struct OracleSummary {
     pub applied: Judged,
     /// Mean of (best score − score without any advice): what asking is worth at best.
     pub value_of_advice: Option<Estimate>,
+}
+
+/// The per-situation summary of decision records: horizon labels by what was
+/// driven, overrides and agreements, and — for labelled records — agreement
+/// with the oracle and regret of the rules, the model and what was driven.
+pub fn summarize<'r>(records: impl IntoIterator<Item = &'r DecisionRecord>) -> BTreeMap<String, SituationSummary> {
+    let mut out: BTreeMap<String, SituationSummary> = BTreeMap::new();
+    let mut judged: BTreeMap<String, Regrets> = BTreeMap::new();
+    for r in records {
+        if let Some(o) = &r.oracle {
+            let j = judged
+                .entry(r.situation.clone())
+                .or_insert_with(|| Regrets { tolerance: o.tolerance, ..Regrets::default() });
+            let (rr, mr, ar) = r.regrets();
+            j.rules.extend(rr);
+            j.model.extend(mr);
+            j.applied.extend(ar);
+            j.value.push(f64::from(o.best_score - o.no_advice_score));
+        }
+        let s = out.entry(r.situation.clone()).or_default();
+        s.triggers += 1;
+        let Some(good) = r.good else { continue };
+        s.measured.add(good);
+        s.by_applied.entry(r.applied.clone()).or_default().add(good);
+        if r.rules.is_some() {
+            if r.overrode_rules {
+                s.overrides.add(good);
+            } else if matches!(r.applied.as_str(), "llm" | "correction") {
+                s.agreements.add(good);
+            }
+        }
+    }
+    for (situation, j) in judged {
+        if let Some(s) = out.get_mut(&situation) {
+            s.oracle = Some(OracleSummary {
+                labelled: j.value.len(),
+                rules: Judged::of(&j.rules, j.tolerance),
+                model: Judged::of(&j.model, j.tolerance),
+                applied: Judged::of(&j.applied, j.tolerance),
+                value_of_advice: mean_interval(&j.value),
+            });
+        }
+    }
+    out
 }
 
 /// Regrets gathered per situation for the oracle summary.
@@ -206,13 +251,13 @@ impl Decisions {
         self.by_trigger.insert(t.id, self.records.len());
         self.records.push(DecisionRecord {
             trigger_id: t.id,
-            situation: t.situation().name(),
+            situation: t.situation().name().to_string(),
             sim_us,
             episode: self.episode,
             rules: None,
             answer: None,
             answer_source: None,
-            applied: "none",
+            applied: "none".into(),
             applied_advice: None,
             overrode_rules: false,
             horizon: None,
@@ -240,7 +285,7 @@ impl Decisions {
                 r.model_advice = Some(text.clone());
             }
             r.answer = Some(text);
-            r.answer_source = Some(source_name(a.source));
+            r.answer_source = Some(source_name(a.source).to_string());
         }
     }
 
@@ -251,7 +296,8 @@ impl Decisions {
         r.applied = match applied {
             None => "none",
             Some((s, _)) => source_name(*s),
-        };
+        }
+        .to_string();
         r.applied_advice = applied.map(|(_, text)| text.clone());
         r.overrode_rules = match (&r.rules, applied) {
             (Some(rules), Some((s, text))) => *s != AdviceSource::Rules && text != rules,
@@ -259,7 +305,7 @@ impl Decisions {
         };
         r.good = Some(label(h, &self.rules));
         r.score = Some(score(h));
-        r.end = Some(end_name(h.end));
+        r.end = Some(end_name(h.end).to_string());
         r.horizon = Some(h.clone());
     }
 
@@ -273,7 +319,7 @@ impl Decisions {
         if a.round == 0 {
             r.model_margin = a.margin.is_finite().then_some(a.margin);
             let reason = a.fallback_reason();
-            r.fallback_reason = (reason != hybridnav_bus::FallbackReason::None).then(|| reason.name());
+            r.fallback_reason = (reason != hybridnav_bus::FallbackReason::None).then(|| reason.name().to_string());
         }
     }
 
@@ -291,45 +337,9 @@ impl Decisions {
 
     /// The summary per situation (name → summary), over records from episodes
     /// at or after `from_episode` (the measured ones).
-    pub fn summary(&self, from_episode: usize) -> BTreeMap<&'static str, SituationSummary> {
-        let mut out: BTreeMap<&'static str, SituationSummary> = BTreeMap::new();
-        let mut judged: BTreeMap<&'static str, Regrets> = BTreeMap::new();
-        for r in self.records.iter().filter(|r| r.episode >= from_episode) {
-            if let Some(o) = &r.oracle {
-                let j = judged
-                    .entry(r.situation)
-                    .or_insert_with(|| Regrets { tolerance: o.tolerance, ..Regrets::default() });
-                let (rr, mr, ar) = r.regrets();
-                j.rules.extend(rr);
-                j.model.extend(mr);
-                j.applied.extend(ar);
-                j.value.push(f64::from(o.best_score - o.no_advice_score));
-            }
-            let s = out.entry(r.situation).or_default();
-            s.triggers += 1;
-            let Some(good) = r.good else { continue };
-            s.measured.add(good);
-            s.by_applied.entry(r.applied).or_default().add(good);
-            if r.rules.is_some() {
-                if r.overrode_rules {
-                    s.overrides.add(good);
-                } else if matches!(r.applied, "llm" | "correction") {
-                    s.agreements.add(good);
-                }
-            }
-        }
-        for (situation, j) in judged {
-            if let Some(s) = out.get_mut(situation) {
-                s.oracle = Some(OracleSummary {
-                    labelled: j.value.len(),
-                    rules: Judged::of(&j.rules, j.tolerance),
-                    model: Judged::of(&j.model, j.tolerance),
-                    applied: Judged::of(&j.applied, j.tolerance),
-                    value_of_advice: mean_interval(&j.value),
-                });
-            }
-        }
-        out
+    pub fn summary(&self, from_episode: usize) -> BTreeMap<String, SituationSummary> {
+        let measured: Vec<&DecisionRecord> = self.records.iter().filter(|r| r.episode >= from_episode).collect();
+        summarize(measured)
     }
 }
 
@@ -382,9 +392,9 @@ mod tests {
             }
         }
         let r = d.records();
-        assert_eq!((r[0].applied, r[0].overrode_rules, r[0].good), ("llm", false, Some(true)));
-        assert_eq!((r[1].applied, r[1].overrode_rules, r[1].good), ("llm", true, Some(false)));
-        assert_eq!((r[2].applied, r[2].overrode_rules), ("rules", false));
+        assert_eq!((r[0].applied.as_str(), r[0].overrode_rules, r[0].good), ("llm", false, Some(true)));
+        assert_eq!((r[1].applied.as_str(), r[1].overrode_rules, r[1].good), ("llm", true, Some(false)));
+        assert_eq!((r[2].applied.as_str(), r[2].overrode_rules), ("rules", false));
         let s = &d.summary(0)["high_risk_avoidance"];
         assert_eq!((s.triggers, s.measured.n, s.measured.good), (3, 3, 1));
         assert_eq!(s.overrides, Tally { n: 1, good: 0 });

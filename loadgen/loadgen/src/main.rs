@@ -49,6 +49,54 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Train the firmware's DQN in the simulator and write its blob.
     TrainDqn(train_dqn::TrainDqnArgs),
+    /// Summarise oracle-labelled decisions (`sim --oracle --decisions` files):
+    /// agreement and regret per situation, and the margin calibration they give.
+    Oracle(OracleArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct OracleArgs {
+    /// Decision files (JSON lines).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Also print the margin calibration these decisions give.
+    #[arg(long)]
+    calibrate: bool,
+}
+
+fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
+    let mut records = Vec::new();
+    for f in &a.files {
+        let text = std::fs::read_to_string(f).with_context(|| format!("cannot read {}", f.display()))?;
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let r: decisions::DecisionRecord = serde_json::from_str(line)
+                .with_context(|| format!("{}:{}: not a decision record", f.display(), i + 1))?;
+            records.push(r);
+        }
+    }
+    println!(
+        "{} decisions, {} oracle-labelled\n",
+        records.len(),
+        records.iter().filter(|r| r.oracle.is_some()).count()
+    );
+    print!("{}", oracle::table(&records));
+    if a.calibrate {
+        println!(
+            "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
+        );
+        for c in calibrate::calibrate(&records, 5) {
+            let th = if c.threshold >= hybridnav_config::MARGIN_NEVER {
+                "never".into()
+            } else {
+                format!("{:.2}", c.threshold)
+            };
+            println!(
+                "| {} | {} | {} | {} | {:+.2} | {th} | {} |",
+                c.situation, c.decisions, c.overrides, c.overrides_helped, c.mean_gain, c.kept
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Parses `X,Y,THETA`.
@@ -367,5 +415,6 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Experiment(a) => experiment::run(a),
         Command::TrainDqn(a) => train_dqn::run(a),
+        Command::Oracle(a) => cmd_oracle(a),
     }
 }

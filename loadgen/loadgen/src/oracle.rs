@@ -26,7 +26,7 @@ use hybridnav_firmware::horizon::{LabelRules, label, score};
 use hybridnav_firmware::{Controller, MotorCommand};
 use hybridnav_protocol::{AdviceSource, Horizon, Message, Trigger, encode_to_vec};
 use hybridnav_sim::World;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// How the oracle rolls out.
 #[derive(Debug, Clone, Copy)]
@@ -45,7 +45,7 @@ impl Default for OracleOptions {
 }
 
 /// One candidate's rollout.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Candidate {
     /// What it asks ([`describe`] of its advice).
     pub advice: String,
@@ -58,7 +58,7 @@ pub struct Candidate {
 }
 
 /// The oracle's verdict on one trigger.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct OracleLabel {
     /// Every candidate, in [`candidates`] order.
     pub candidates: Vec<Candidate>,
@@ -164,6 +164,45 @@ pub fn label_trigger(
 pub fn rules_advice(t: &Trigger) -> String {
     let a: Answer = hybridnav_advice::fallback(t);
     describe(&to_advice(t, &a, 1, 0, AdviceSource::Fallback))
+}
+
+/// A markdown table per situation of oracle-labelled decision records
+/// (`--decisions` files): agreement with the oracle (share within tolerance
+/// of the best, Wilson 95 %) and mean regret (Student-t 95 %) of the rules'
+/// answer, the model's (where it gave one) and what was driven, and what an
+/// answer is worth at best over no advice.
+pub fn table(records: &[crate::decisions::DecisionRecord]) -> String {
+    use crate::decisions::{Judged, summarize};
+    use std::fmt::Write;
+    let j = |x: &Judged| -> String {
+        match (&x.agreement, &x.regret) {
+            (Some(a), Some(r)) => {
+                let ci = |e: &hybridnav_sim::metrics::Estimate, pct: bool| match e.ci95 {
+                    Some((lo, hi)) if pct => format!(" [{:.0}–{:.0}]", lo * 100.0, hi * 100.0),
+                    Some((lo, hi)) => format!(" [{lo:.2}, {hi:.2}]"),
+                    None => String::new(),
+                };
+                format!("{} · {:.0}%{} · {:.2}{}", x.n, a.value * 100.0, ci(a, true), r.value, ci(r, false))
+            }
+            _ => "–".into(),
+        }
+    };
+    let mut md = String::from(
+        "| situation | labelled | rules: n · agree · regret | model: n · agree · regret | driven: n · agree · regret | best − no advice |\n|---|---|---|---|---|---|\n",
+    );
+    for (situation, s) in summarize(records) {
+        let Some(o) = s.oracle else { continue };
+        let value = o.value_of_advice.map_or("–".into(), |v| format!("{:.2}", v.value));
+        let _ = writeln!(
+            md,
+            "| {situation} | {} | {} | {} | {} | {value} |",
+            o.labelled,
+            j(&o.rules),
+            j(&o.model),
+            j(&o.applied)
+        );
+    }
+    md
 }
 
 #[cfg(test)]

@@ -269,7 +269,7 @@ pub struct SimReport {
     /// Per situation (measured episodes): triggers, horizon labels by the
     /// advisor whose answer was driven, the model's overrides of the rules,
     /// and — with `--oracle` — agreement and regret against the oracle.
-    pub advice_by_situation: BTreeMap<&'static str, SituationSummary>,
+    pub advice_by_situation: BTreeMap<String, SituationSummary>,
     /// 95 % intervals of the rates and means.
     pub confidence: BTreeMap<&'static str, Option<(f64, f64)>>,
     /// What ran: map, start, goal, policy, blob, table.
