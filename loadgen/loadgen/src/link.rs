@@ -37,6 +37,17 @@ pub fn frames(bytes: &[u8]) -> impl Iterator<Item = &[u8]> {
     bytes.split_inclusive(|b| *b == 0).filter(|f| !f.is_empty())
 }
 
+/// The Advice messages among the frames in `bytes`, fed through `rx` (which
+/// keeps a frame split across reads).
+pub fn advice_in(rx: &mut Decoder, bytes: &[u8]) -> Vec<hybridnav_protocol::Advice> {
+    rx.feed(bytes)
+        .filter_map(|r| match r {
+            Ok(Message::Advice(a)) => Some(a),
+            _ => None,
+        })
+        .collect()
+}
+
 /// Decodes a single wire frame (delimiter included), if it is one.
 pub fn decode(frame: &[u8]) -> Option<Message> {
     let mut d: Decoder = Decoder::new();
@@ -182,34 +193,16 @@ impl McuLink {
                 Some(Message::Horizon(h)) => {
                     self.decisions.horizon(&h);
                     let good = hybridnav_firmware::horizon::label(&h, &Default::default());
-                    if let Some((trigger, round)) = self.advice_rounds.get(&h.advice_id).copied()
-                        && self.labels == Labels::Horizon
-                        && hybridnav_advice::wants_correction(h.situation, good)
-                        && round < self.max_rounds
-                    {
-                        self.pending.push(Pending {
-                            trigger_id: trigger,
-                            round: round + 1,
-                            sim_us,
-                            wall: Instant::now(),
-                            awaiting_final: false,
-                        });
+                    if self.labels == Labels::Horizon && hybridnav_advice::wants_correction(h.situation, good) {
+                        self.await_correction(h.advice_id, sim_us);
                     }
                 }
-                Some(Message::Outcome(o)) if self.labels == Labels::Reward => {
-                    let effective = o.reward_after > o.reward_before && !o.refused;
-                    if let Some((trigger, round)) = self.advice_rounds.get(&o.advice_id).copied()
-                        && !effective
-                        && round < self.max_rounds
-                    {
-                        self.pending.push(Pending {
-                            trigger_id: trigger,
-                            round: round + 1,
-                            sim_us,
-                            wall: Instant::now(),
-                            awaiting_final: false,
-                        });
-                    }
+                // The reward label: ineffective unless the reward rose and
+                // the advice was applied.
+                Some(Message::Outcome(o))
+                    if self.labels == Labels::Reward && (o.reward_after <= o.reward_before || o.refused) =>
+                {
+                    self.await_correction(o.advice_id, sim_us);
                 }
                 _ => {}
             }
@@ -243,6 +236,22 @@ impl McuLink {
         Ok(())
     }
 
+    /// The evaluator will correct advice `advice_id` (if rounds remain): a
+    /// window opens for the correction.
+    fn await_correction(&mut self, advice_id: u32, sim_us: u64) {
+        if let Some((trigger, round)) = self.advice_rounds.get(&advice_id).copied()
+            && round < self.max_rounds
+        {
+            self.pending.push(Pending {
+                trigger_id: trigger,
+                round: round + 1,
+                sim_us,
+                wall: Instant::now(),
+                awaiting_final: false,
+            });
+        }
+    }
+
     /// Takes in what the services sent back. `sim_us` is the current simulated time.
     pub fn poll(&mut self, sim_us: u64, lat: &mut Latencies) {
         if let Some((_, sub)) = &self.advice_bus {
@@ -250,14 +259,7 @@ impl McuLink {
             let _ = sub.drain(|_, a| decisions.bus_advice(a));
         }
         while let Some((at, frame)) = self.link.try_recv() {
-            let advice: Vec<_> = self
-                .rx
-                .feed(&frame)
-                .filter_map(|r| match r {
-                    Ok(Message::Advice(a)) => Some(a),
-                    _ => None,
-                })
-                .collect();
+            let advice = advice_in(&mut self.rx, &frame);
             for a in advice {
                 self.stats.advice += 1;
                 let provisional = a.source == AdviceSource::Rules;

@@ -22,7 +22,7 @@
 
 use crate::corrupt::{Corruption, Corruptor};
 use crate::latency::{Budget, BudgetResult, Latencies, LatencySummary, check};
-use crate::link::{decode, frames};
+use crate::link::{advice_in, decode, frames};
 use anyhow::Context;
 use hybridnav_bus::{Bus, Subscriber, topic};
 use hybridnav_capture::Direction;
@@ -174,8 +174,10 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
     Ok(rx)
 }
 
+/// Restarts of the four services, from the supervisor's heartbeat.
 fn restarts(m: &Monitor) -> u64 {
-    m.counters("hybridnav").values().sum()
+    let c = m.counters("hybridnav");
+    ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator"].iter().filter_map(|s| c.get(*s)).sum()
 }
 
 fn decode_errors(m: &Monitor) -> u64 {
@@ -207,14 +209,7 @@ impl Answers {
 
     fn take(&mut self, link: &Link, lat: &mut Latencies) {
         while let Some((at, frame)) = link.try_recv() {
-            let advice: Vec<_> = self
-                .decoder
-                .feed(&frame)
-                .filter_map(|r| match r {
-                    Ok(Message::Advice(a)) => Some(a),
-                    _ => None,
-                })
-                .collect();
+            let advice = advice_in(&mut self.decoder, &frame);
             for a in advice {
                 self.received += 1;
                 match a.source {

@@ -13,9 +13,11 @@
 //! `feedback.max_correction_rounds` per trigger; an answer the label did not
 //! condemn is never corrected. Of the provisional and final advice of an
 //! anytime trigger, the label goes to the one the MCU drove; the other is
-//! stored unlabelled (`superseded`). An advice with neither outcome nor
-//! horizon after `feedback.outcome_timeout_ms` is stored without them and
-//! counted.
+//! stored unlabelled (`superseded`). Every advice is written to the store as
+//! it arrives, so an outcome or horizon that comes after a restart of this
+//! process is still recorded against it (`recovered`). An advice with neither
+//! outcome nor horizon after `feedback.outcome_timeout_ms` is dropped from
+//! memory and counted (`timed_out`).
 //!
 //! Every `feedback.report_every_s` it publishes (topic `dependence`) and logs
 //! how dependent the robot still is on the LLM: the share of telemetry samples
@@ -59,6 +61,7 @@ struct Totals {
     superseded: u64,
     unadvised_horizons: u64,
     unknown_horizons: u64,
+    recovered: u64,
     corrections: u64,
     timed_out: u64,
     unknown_outcomes: u64,
@@ -162,14 +165,42 @@ impl Evaluator {
         } else {
             self.totals.llm += 1;
         }
-        self.pending.insert(a.advice_id, Pending { advice: *a, since: Instant::now(), stored: false });
+        // Into the store at once (its own transaction, synchronous = FULL): an
+        // outcome or horizon that arrives after a restart of this process still
+        // finds its advice there.
+        let mut p = Pending { advice: *a, since: Instant::now(), stored: false };
+        self.persist(&mut p, None, None);
+        self.pending.insert(a.advice_id, p);
+    }
+
+    /// An outcome or horizon of an advice this process does not hold (it was
+    /// restarted in between): recorded against the advice the store holds.
+    fn recover(&mut self, o: Option<&Outcome>, h: Option<(&Horizon, bool)>) -> bool {
+        let Some(store) = self.store.as_mut() else { return false };
+        let r = match (o, h) {
+            (Some(o), _) => store.insert_outcome(o, ms_now()).map(|x| x.is_some()),
+            (None, Some((h, good))) => store.insert_horizon(h, good, ms_now()),
+            (None, None) => Ok(false),
+        };
+        match r {
+            Ok(found) => {
+                self.totals.recovered += u64::from(found);
+                found
+            }
+            Err(e) => {
+                self.store_error(&e);
+                false
+            }
+        }
     }
 
     fn on_outcome(&mut self, b: &BusOutcome) {
         let o = Outcome::from(b);
         let Some(mut p) = self.pending.remove(&o.advice_id) else {
-            self.totals.unknown_outcomes += 1;
-            debug!(advice = o.advice_id, "outcome of an advice this evaluator did not see");
+            if !self.recover(Some(&o), None) {
+                self.totals.unknown_outcomes += 1;
+                debug!(advice = o.advice_id, "outcome of an advice neither held nor stored");
+            }
             return;
         };
         self.totals.measured += 1;
@@ -235,11 +266,13 @@ impl Evaluator {
             self.totals.unadvised_horizons += 1;
             return;
         }
+        let good = label(&h, &self.labels);
         let Some(mut p) = self.pending.remove(&h.advice_id) else {
-            self.totals.unknown_horizons += 1;
+            if !self.recover(None, Some((&h, good))) {
+                self.totals.unknown_horizons += 1;
+            }
             return;
         };
-        let good = label(&h, &self.labels);
         self.totals.labelled += 1;
         self.totals.good += u64::from(good);
         self.persist(&mut p, None, Some((&h, good)));
@@ -333,6 +366,7 @@ impl Evaluator {
             ("superseded", t.superseded),
             ("unadvised_horizons", t.unadvised_horizons),
             ("unknown_horizons", t.unknown_horizons),
+            ("recovered", t.recovered),
             ("corrections", t.corrections),
             ("timed_out", t.timed_out),
             ("unknown_outcomes", t.unknown_outcomes),
@@ -426,9 +460,11 @@ fn run(cfg: Config) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
+    hybridnav_service::private_files();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "feedback-evaluator");
+    tracing::info!(config = %source, "configuration");
     let r = run(cfg);
     if let Err(e) = &r {
         error!(error = format!("{e:#}"), "feedback-evaluator failed");

@@ -365,6 +365,39 @@ impl LlamaEngine {
     }
 }
 
+impl LlamaEngine {
+    /// Evaluates a prompt: the rendered prefix `rp` from the cache, then
+    /// `tail` (logits for its last token), refusing at once what the cost
+    /// estimate says cannot finish before `deadline` (with generation when
+    /// `generates`) and what cannot fit the context with `reserve` tokens left.
+    /// Returns the prefix length and whether it came from the cache.
+    fn evaluate(
+        &mut self,
+        rp: &str,
+        tail: &[LlamaToken],
+        reserve: usize,
+        generates: bool,
+        deadline: Instant,
+        started: Instant,
+    ) -> Result<(usize, bool), EngineError> {
+        if tail.is_empty() {
+            return Err(llama("empty prompt tail"));
+        }
+        let (n_prefix, cached) = self.load_prefix(rp)?;
+        if n_prefix + tail.len() + reserve >= self.cfg.context as usize {
+            return Err(llama("prompt does not fit the context"));
+        }
+        if Instant::now() + self.cost.predict(tail.len(), rp, generates) > deadline {
+            self.cost.refused();
+            return Err(EngineError::Deadline(started.elapsed()));
+        }
+        let t_tail = Instant::now();
+        self.decode(tail, n_prefix, true, Some((deadline, started)))?;
+        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail.len() as f64);
+        Ok((n_prefix, cached))
+    }
+}
+
 impl Engine for LlamaEngine {
     fn answer(
         &mut self,
@@ -376,21 +409,9 @@ impl Engine for LlamaEngine {
     ) -> Result<Generation, EngineError> {
         let started = Instant::now();
         let (rp, rt) = self.render(prefix, tail);
-        let (n_prefix, cached) = self.load_prefix(&rp)?;
         let tail_tokens = self.tokenize(&format!("{rt}{prefill}"), false);
-        if tail_tokens.is_empty() {
-            return Err(llama("empty prompt tail"));
-        }
-        if n_prefix + tail_tokens.len() + self.cfg.max_tokens as usize >= self.cfg.context as usize {
-            return Err(llama("prompt does not fit the context"));
-        }
-        if Instant::now() + self.cost.predict(tail_tokens.len(), &rp, true) > deadline {
-            self.cost.refused();
-            return Err(EngineError::Deadline(started.elapsed()));
-        }
-        let t_tail = Instant::now();
-        self.decode(&tail_tokens, n_prefix, true, Some((deadline, started)))?;
-        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64);
+        let (n_prefix, cached) =
+            self.evaluate(&rp, &tail_tokens, self.cfg.max_tokens as usize, true, deadline, started)?;
         let mut sampler = LlamaSampler::chain_simple([
             LlamaSampler::grammar(self.model, grammar, "root").map_err(|e| llama(format!("grammar: {e:?}")))?,
             LlamaSampler::greedy(),
@@ -442,9 +463,6 @@ impl Engine for LlamaEngine {
         let (rp, rt) = self.render(prefix, tail);
         let head = format!("{rt}{prefill}");
         let tail_tokens = self.tokenize(&head, false);
-        if tail_tokens.is_empty() {
-            return Err(llama("empty prompt tail"));
-        }
         // Each candidate's first token, where the joint tokenisation keeps the
         // prompt's tokens intact and the first tokens all differ.
         let mut firsts: Vec<usize> = Vec::with_capacity(continuations.len());
@@ -459,17 +477,7 @@ impl Engine for LlamaEngine {
             }
             firsts.push(id);
         }
-        let (n_prefix, cached) = self.load_prefix(&rp)?;
-        if n_prefix + tail_tokens.len() + 1 >= self.cfg.context as usize {
-            return Err(llama("prompt does not fit the context"));
-        }
-        if Instant::now() + self.cost.predict(tail_tokens.len(), &rp, false) > deadline {
-            self.cost.refused();
-            return Err(EngineError::Deadline(started.elapsed()));
-        }
-        let t_tail = Instant::now();
-        self.decode(&tail_tokens, n_prefix, true, Some((deadline, started)))?;
-        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail_tokens.len() as f64);
+        let (n_prefix, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
         // The prefix's cached state no longer matches sequence 0 past the
         // prefix; the next request drops the tail (load_prefix) as usual.
         let logits = self.ctx.get_logits_ith(-1);
@@ -505,6 +513,51 @@ impl Engine for LlamaEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The real engine, the default model (installed by `make test`; its
+    /// absence fails the test rather than skipping it).
+    fn real_engine() -> LlamaEngine {
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/SmolLM2-135M-Instruct.Q4_1.gguf");
+        assert!(model.is_file(), "{} missing: make model", model.display());
+        LlamaEngine::load(
+            &model,
+            hybridnav_advice::SYSTEM_PROMPT,
+            EngineConfig { threads: 2, context: 2048, max_tokens: 48 },
+        )
+        .unwrap()
+    }
+
+    /// A deadline that expires while the real model is generating: the engine
+    /// stops at the next token boundary with `Deadline` (the worker then lets
+    /// the fallback answer), long before the whole answer would have taken.
+    #[test]
+    fn the_real_engine_gives_up_mid_generation_when_the_deadline_passes() {
+        let mut e = real_engine();
+        let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning)
+            .into_iter()
+            .find(|t| t.situation() == hybridnav_protocol::Situation::DeadlockResolution)
+            .unwrap();
+        let p = hybridnav_advice::prompt(&t, &[]);
+        let g = hybridnav_advice::grammar(&t, None);
+        let far = Instant::now() + Duration::from_secs(30);
+        e.warm(&p.prefix).unwrap();
+        // Whole answers, warm: how long the evaluation and the generation take.
+        let whole = e.answer(&p.prefix, &p.tail, &g.prefill, &g.rest, far).unwrap();
+        assert!(whole.generated >= 3, "{whole:?}");
+        let sc = e.score(&p.prefix, &p.tail, "{\"action\":\"", &["left\"}".into(), "right\"}".into()], far).unwrap();
+        let eval = sc.map(|s| s.elapsed).unwrap_or(whole.elapsed / 2);
+        assert!(whole.elapsed > eval, "generation must cost something: {whole:?} vs {eval:?}");
+        // The estimate must not refuse up front: this tests the deadline *during* the work.
+        e.cost.tail_us = 1.0;
+        e.cost.gen_us = 1.0;
+        let budget = eval + (whole.elapsed - eval) / 3;
+        let started = Instant::now();
+        let r = e.answer(&p.prefix, &p.tail, &g.prefill, &g.rest, started + budget);
+        let took = started.elapsed();
+        assert!(matches!(r, Err(EngineError::Deadline(_))), "{r:?} (budget {budget:?}, whole {:?})", whole.elapsed);
+        // It stopped at a token boundary after the deadline, not at the end.
+        assert!(took < whole.elapsed, "took {took:?}, a whole answer takes {:?}", whole.elapsed);
+    }
 
     #[test]
     fn after_a_spike_the_estimate_recovers_and_the_model_runs_again() {

@@ -483,9 +483,11 @@ fn bench(
 }
 
 fn main() -> anyhow::Result<()> {
+    hybridnav_service::private_files();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "llm-worker");
+    tracing::info!(config = %source, "configuration");
     let r = match cli.command.unwrap_or(Command::Run) {
         Command::Run => run(cfg),
         Command::Tokens => tokens(&cfg),

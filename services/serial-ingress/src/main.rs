@@ -300,6 +300,11 @@ async fn serve(
                         Ok(()) => {
                             ing.counters.advice_out += 1;
                             ing.record(Direction::PiToMcu, t, &frame);
+                            // The decoded channel too, as for the MCU's frames.
+                            let mut d: Decoder = Decoder::new();
+                            if let Some(Ok(m)) = d.feed(&frame).next() {
+                                ing.record_decoded(Direction::PiToMcu, t, &m);
+                            }
                         }
                         Err(_) => ing.counters.advice_dropped += 1,
                     }
@@ -430,9 +435,11 @@ async fn run(cfg: Config, cli: Cli) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
+    hybridnav_service::private_files();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "serial-ingress");
+    tracing::info!(config = %source, "configuration");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let r = rt.block_on(run(cfg, cli));
     if let Err(e) = &r {

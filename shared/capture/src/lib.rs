@@ -160,6 +160,8 @@ pub struct Capture {
     /// Why reading stopped early: the file is damaged (truncated, a corrupt
     /// record) after the records above, which are kept; `None` when whole.
     pub damaged: Option<String>,
+    /// Messages read per topic, every topic (raw and decoded).
+    pub topics: BTreeMap<String, u64>,
 }
 
 impl Capture {
@@ -189,6 +191,7 @@ pub fn read(path: &Path) -> Result<Capture, CaptureError> {
             }
             Err(e) => return Err(e.into()),
         };
+        *cap.topics.entry(m.channel.topic.clone()).or_default() += 1;
         let direction = match m.channel.topic.as_str() {
             TOPIC_MCU_TO_PI => Direction::McuToPi,
             TOPIC_PI_TO_MCU => Direction::PiToMcu,

@@ -165,6 +165,8 @@ const SCHEMA_VERSION: i64 = 2;
 /// `advice.source` of an imported labelled example (beyond the protocol's
 /// `AdviceSource` indices 0–3).
 const SOURCE_ORACLE: u8 = 4;
+/// `advice.source` of the fallback (the protocol's index).
+const SOURCE_FALLBACK: u8 = 1;
 
 /// Version 1 → 2: the horizon labels.
 const MIGRATE_2: &str = "
@@ -277,6 +279,14 @@ impl Store {
         Ok(store)
     }
 
+    /// The durability settings the connection runs with: (`journal_mode`,
+    /// `synchronous`), e.g. `("wal", 2)` for WAL with `FULL`.
+    pub fn durability(&self) -> Result<(String, i64), RagError> {
+        let mode: String = self.conn.pragma_query_value(None, "journal_mode", |r| r.get(0))?;
+        let sync: i64 = self.conn.pragma_query_value(None, "synchronous", |r| r.get(0))?;
+        Ok((mode, sync))
+    }
+
     fn load_index(&mut self) -> Result<(), RagError> {
         let mut stmt = self.conn.prepare("SELECT id, situation, policy, features FROM situations ORDER BY id")?;
         let mut rows = stmt.query([])?;
@@ -341,42 +351,7 @@ impl Store {
     /// Records many triggers, each with an answer, in one transaction (seeding a
     /// store, benchmarks); returns how many were stored.
     pub fn import(&mut self, rows: &[(Trigger, String)], now_ms: i64) -> Result<usize, RagError> {
-        let tx = self.conn.transaction()?;
-        let mut ids = Vec::with_capacity(rows.len());
-        {
-            let mut sit = tx.prepare(
-                "INSERT INTO situations (created_ms, boot_id, trigger_id, situation, policy, state, features, summary)
-                 VALUES (?1, 0, ?2, ?3, ?4, ?5, ?6, ?7)",
-            )?;
-            let mut adv = tx.prepare(
-                "INSERT INTO advice (situation_id, advice_id, trigger_id, round, source, answer, created_ms)
-                 VALUES (?1, ?2, ?2, 0, 1, ?3, ?4)",
-            )?;
-            for (t, answer) in rows {
-                let f = features(t);
-                sit.execute(params![
-                    now_ms,
-                    t.id,
-                    t.situation() as u8,
-                    t.policy as u8,
-                    t.state,
-                    features_blob(&f),
-                    summary(t)
-                ])?;
-                let id = tx.last_insert_rowid();
-                adv.execute(params![id, t.id, answer, now_ms])?;
-                ids.push((id, key(t.situation(), t.policy), f));
-            }
-        }
-        tx.commit()?;
-        self.rows += ids.len() as u64;
-        if self.opts.index {
-            for (id, k, f) in &ids {
-                self.index.entry(*k).or_default().push((*id, *f));
-            }
-        }
-        self.enforce_retention()?;
-        Ok(ids.len())
+        self.import_rows(rows.iter().map(|(t, a)| (t, a.as_str(), SOURCE_FALLBACK, None)), now_ms)
     }
 
     /// Records labelled examples — a trigger, the answer that worked best for it
@@ -384,8 +359,17 @@ impl Store {
     /// in one transaction; they are retrieved like the robot's own experience,
     /// with source `oracle`. Returns how many were stored.
     pub fn import_labelled(&mut self, rows: &[(Trigger, String, bool)], now_ms: i64) -> Result<usize, RagError> {
+        self.import_rows(rows.iter().map(|(t, a, good)| (t, a.as_str(), SOURCE_ORACLE, Some(*good))), now_ms)
+    }
+
+    /// One transaction of (trigger, answer, advice source, horizon label) rows.
+    fn import_rows<'r>(
+        &mut self,
+        rows: impl Iterator<Item = (&'r Trigger, &'r str, u8, Option<bool>)>,
+        now_ms: i64,
+    ) -> Result<usize, RagError> {
         let tx = self.conn.transaction()?;
-        let mut ids = Vec::with_capacity(rows.len());
+        let mut ids = Vec::new();
         {
             let mut sit = tx.prepare(
                 "INSERT INTO situations (created_ms, boot_id, trigger_id, situation, policy, state, features, summary)
@@ -393,13 +377,13 @@ impl Store {
             )?;
             let mut adv = tx.prepare(
                 "INSERT INTO advice (situation_id, advice_id, trigger_id, round, source, answer, created_ms)
-                 VALUES (?1, 0, ?2, 0, ?3, ?4, ?5)",
+                 VALUES (?1, ?2, ?2, 0, ?3, ?4, ?5)",
             )?;
             let mut hz = tx.prepare(
                 "INSERT INTO horizons (advice_row, good, score, end_kind, progress_mm, min_distance_mm, created_ms)
                  VALUES (?1, ?2, 0, 0, 0, 0, ?3)",
             )?;
-            for (t, answer, good) in rows {
+            for (t, answer, source, label) in rows {
                 let f = features(t);
                 sit.execute(params![
                     now_ms,
@@ -411,8 +395,10 @@ impl Store {
                     summary(t)
                 ])?;
                 let id = tx.last_insert_rowid();
-                adv.execute(params![id, t.id, SOURCE_ORACLE, answer, now_ms])?;
-                hz.execute(params![tx.last_insert_rowid(), good, now_ms])?;
+                adv.execute(params![id, t.id, source, answer, now_ms])?;
+                if let Some(good) = label {
+                    hz.execute(params![tx.last_insert_rowid(), good, now_ms])?;
+                }
                 ids.push((id, key(t.situation(), t.policy), f));
             }
         }
@@ -465,19 +451,42 @@ impl Store {
         Ok(self.conn.last_insert_rowid())
     }
 
+    /// The latest advice row of `advice_id` and its situation. An advice stored
+    /// before its trigger's situation (the evaluator writes each advice as it
+    /// arrives, possibly before the prompt builder has written the situation)
+    /// is linked to it here, so it is retrieved like any other.
+    fn advice_row(&mut self, advice_id: u32) -> Result<Option<(i64, Option<i64>)>, RagError> {
+        let row: Option<(i64, Option<i64>, u32)> = self
+            .conn
+            .query_row(
+                "SELECT id, situation_id, trigger_id FROM advice WHERE advice_id = ?1 ORDER BY id DESC LIMIT 1",
+                params![advice_id],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .optional()?;
+        let Some((id, situation_id, trigger_id)) = row else { return Ok(None) };
+        if situation_id.is_some() {
+            return Ok(Some((id, situation_id)));
+        }
+        let situation_id: Option<i64> = self
+            .conn
+            .query_row(
+                "SELECT id FROM situations WHERE trigger_id = ?1 ORDER BY id DESC LIMIT 1",
+                params![trigger_id],
+                |r| r.get(0),
+            )
+            .optional()?;
+        if let Some(sid) = situation_id {
+            self.conn.execute("UPDATE advice SET situation_id = ?1 WHERE id = ?2", params![sid, id])?;
+        }
+        Ok(Some((id, situation_id)))
+    }
+
     /// Records the outcome of an advice (by advice id, its latest row); returns
     /// whether it was effective (`reward_after > reward_before` and not refused),
     /// or `None` when the advice is unknown.
     pub fn insert_outcome(&mut self, o: &Outcome, now_ms: i64) -> Result<Option<bool>, RagError> {
-        let row: Option<(i64, Option<i64>)> = self
-            .conn
-            .query_row(
-                "SELECT id, situation_id FROM advice WHERE advice_id = ?1 ORDER BY id DESC LIMIT 1",
-                params![o.advice_id],
-                |r| Ok((r.get(0)?, r.get(1)?)),
-            )
-            .optional()?;
-        let Some((advice_row, situation_id)) = row else { return Ok(None) };
+        let Some((advice_row, situation_id)) = self.advice_row(o.advice_id)? else { return Ok(None) };
         let effective = o.reward_after > o.reward_before && !o.refused;
         let tx = self.conn.transaction()?;
         tx.execute(
@@ -496,15 +505,7 @@ impl Store {
     /// returns `false` when the advice is unknown. A label also resolves (or
     /// not) the deadlock episode of its situation.
     pub fn insert_horizon(&mut self, h: &Horizon, good: bool, now_ms: i64) -> Result<bool, RagError> {
-        let row: Option<(i64, Option<i64>)> = self
-            .conn
-            .query_row(
-                "SELECT id, situation_id FROM advice WHERE advice_id = ?1 ORDER BY id DESC LIMIT 1",
-                params![h.advice_id],
-                |r| Ok((r.get(0)?, r.get(1)?)),
-            )
-            .optional()?;
-        let Some((advice_row, situation_id)) = row else { return Ok(false) };
+        let Some((advice_row, situation_id)) = self.advice_row(h.advice_id)? else { return Ok(false) };
         let tx = self.conn.transaction()?;
         tx.execute(
             "INSERT OR REPLACE INTO horizons (advice_row, good, score, end_kind, progress_mm, min_distance_mm, created_ms)

@@ -70,6 +70,21 @@ fn a_situation_its_advice_and_outcome_are_retrieved() {
     assert!(s.retrieve(&other, 3).unwrap().is_empty());
 }
 
+/// The evaluator stores an advice the moment it arrives, which can be before
+/// the prompt builder has stored its situation: the outcome links the two, so
+/// the example is retrieved all the same.
+#[test]
+fn an_advice_stored_before_its_situation_is_linked_by_its_outcome() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open(&dir, 1000);
+    s.insert_advice(&advice(11, 1), r#"{"action":"left"}"#, 1).unwrap();
+    s.insert_situation(&high_risk(1, [50, 2000, 300]), 7, 2).unwrap();
+    assert_eq!(s.insert_outcome(&outcome(11, 1, -0.2, 0.1), 3).unwrap(), Some(true));
+    let got = s.retrieve(&high_risk(2, [60, 1900, 350]), 3).unwrap();
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert_eq!(got[0].effective, Some(true));
+}
+
 #[test]
 fn verified_good_first_then_unmeasured_then_failures() {
     let dir = tempfile::tempdir().unwrap();
