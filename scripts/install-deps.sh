@@ -11,6 +11,7 @@ if [ ${#packages[@]} -eq 0 ]; then
     cmake             # llama.cpp (llama-cpp-sys-2)
     libclang-dev      # bindgen for llama-cpp-sys-2
     fonts-dejavu-core # the font plotters draws with
+    systemd           # systemd-analyze: tests/tests/deploy.rs scores the units offline
   )
 fi
 missing=()

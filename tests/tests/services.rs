@@ -9,24 +9,6 @@ use hybridnav_protocol::*;
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
-fn telemetry(seq: u32) -> Message {
-    Message::Telemetry(Telemetry {
-        seq,
-        t_us: u64::from(seq) * 50_000,
-        distances_mm: [500, 600, 700],
-        state: 40,
-        action: Action::Forward,
-        reward: 0.1,
-        q: [0.0; 4],
-        epsilon: 0.1,
-        alpha: 0.1,
-        speed: 1.0,
-        episode: 0,
-        step: seq,
-        flags: 0,
-    })
-}
-
 fn hello() -> Message {
     Message::Hello(Hello { firmware: FIRMWARE_VERSION, boot_id: 77, policy: Policy::QLearning, uptime_ms: 1 })
 }
@@ -443,4 +425,192 @@ fn a_condemned_parameter_advice_is_corrected_once_and_an_action_advice_never() {
     let mut m = Monitor::new(&rig.services.config, "e2e-corrections-mon").unwrap();
     assert!(m.wait_for("feedback-evaluator", Duration::from_secs(3), |c| c.get("corrections") == Some(&1)).unwrap());
     assert!(m.counters("feedback-evaluator")["labelled"] >= 3);
+}
+
+/// A hung service (SIGSTOP: alive, silent) is killed and restarted like a
+/// dead one once its heartbeats have stopped for `supervisor.hang_timeout_ms`,
+/// and the set answers again.
+#[test]
+fn a_hung_service_is_restarted_when_its_heartbeats_stop() {
+    let _x = exclusive();
+    let mut cfg = base_config();
+    cfg.llm.fallback_only = true;
+    cfg.supervisor.hang_timeout_ms = 1_000;
+    let mut rig = Rig::start(cfg, "hang", false);
+    rig.mcu.send(&hello());
+    let mut m = Monitor::new(&rig.services.config, "e2e-hang-mon").unwrap();
+    assert!(m.wait_for_all(&["prompt-builder"], Duration::from_secs(5)).unwrap());
+    let pid = m.latest["prompt-builder"].pid;
+    let stopped = Instant::now();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGSTOP).unwrap();
+    let end = Instant::now() + Duration::from_secs(10);
+    let restarted = loop {
+        m.poll(Duration::from_millis(100)).unwrap();
+        if m.latest.get("prompt-builder").is_some_and(|h| h.pid != pid) || Instant::now() > end {
+            break m.latest.get("prompt-builder").is_some_and(|h| h.pid != pid);
+        }
+    };
+    assert!(restarted, "a stopped prompt-builder was not restarted\n{}", rig.services.log());
+    // Within the hang timeout, the restart delay and a heartbeat or two.
+    assert!(stopped.elapsed() < Duration::from_secs(5), "{:?}", stopped.elapsed());
+    assert!(rig.services.log().contains("hung"), "{}", rig.services.log());
+    let mut answered = false;
+    for k in 0..10 {
+        rig.mcu.send(&trigger(7000 + k));
+        if rig.mcu.final_advice(Duration::from_secs(1)).is_some() {
+            answered = true;
+            break;
+        }
+    }
+    assert!(answered, "no advice after the restart\n{}", rig.services.log());
+    assert!(m.wait_for("hybridnav", Duration::from_secs(3), |c| c.get("hangs") == Some(&1)).unwrap());
+}
+
+/// The evaluator killed between an advice and its outcome: after the
+/// supervisor restarts it, the outcome and the horizon label are still
+/// recorded against the advice (it was written to the store on arrival).
+#[test]
+fn an_outcome_after_the_evaluator_was_killed_is_still_recorded() {
+    let _x = exclusive();
+    let mut cfg = base_config();
+    cfg.llm.fallback_only = true;
+    let mut rig = Rig::start(cfg, "pending", false);
+    rig.mcu.send(&hello());
+    let ts = samples::all(Policy::QLearning);
+    let mut speed = ts.iter().find(|t| t.situation() == Situation::AdaptiveSpeed).unwrap().clone();
+    speed.id = 4100;
+    rig.mcu.send(&Message::Trigger(speed));
+    let (_, a, _) = rig.mcu.final_advice(Duration::from_secs(3)).expect("advice");
+    let mut m = Monitor::new(&rig.services.config, "e2e-pending-mon").unwrap();
+    assert!(m.wait_for("feedback-evaluator", Duration::from_secs(5), |c| c.get("advice") == Some(&1)).unwrap());
+    let pid = m.latest["feedback-evaluator"].pid;
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    let end = Instant::now() + Duration::from_secs(10);
+    while m.latest.get("feedback-evaluator").is_none_or(|h| h.pid == pid) && Instant::now() < end {
+        m.poll(Duration::from_millis(100)).unwrap();
+    }
+    assert!(m.latest.get("feedback-evaluator").is_some_and(|h| h.pid != pid), "{}", rig.services.log());
+    rig.mcu.send(&Message::Outcome(Outcome {
+        advice_id: a.advice_id,
+        trigger_id: 4100,
+        reward_before: 0.1,
+        reward_after: 0.2,
+        refused: false,
+        steps_active: 300,
+        t_us: 9,
+    }));
+    rig.mcu.send(&horizon(4100, a.advice_id, Situation::AdaptiveSpeed, HorizonEnd::Elapsed));
+    assert!(
+        m.wait_for("feedback-evaluator", Duration::from_secs(5), |c| c.get("recovered") == Some(&2)).unwrap(),
+        "{:?}",
+        m.counters("feedback-evaluator")
+    );
+    let db = rusqlite::Connection::open(&rig.services.config.rag.path).unwrap();
+    let q = |sql: &str| -> i64 { db.query_row(sql, [], |r| r.get(0)).unwrap() };
+    assert_eq!(
+        q(&format!(
+            "SELECT count(*) FROM outcomes o JOIN advice a ON a.id = o.advice_row WHERE a.advice_id = {}",
+            a.advice_id
+        )),
+        1
+    );
+    assert_eq!(
+        q(&format!(
+            "SELECT count(*) FROM horizons h JOIN advice a ON a.id = h.advice_row WHERE a.advice_id = {}",
+            a.advice_id
+        )),
+        1
+    );
+}
+
+/// `hybridnav status --json` against the set, calling `tick` every 100 ms
+/// while it listens (an MCU sends its heartbeat at 1 Hz: a status that starts
+/// after the hello must hear a heartbeat).
+fn status_while(cfg_path: &std::path::Path, mut tick: impl FnMut()) -> (Option<i32>, serde_json::Value) {
+    let mut child = std::process::Command::new(hybridnav_harness::default_bin_dir().join("hybridnav"))
+        .arg("--config")
+        .arg(cfg_path)
+        .args(["status", "--json", "--wait-ms", "1500"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    while child.try_wait().unwrap().is_none() {
+        tick();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = child.wait_with_output().unwrap();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    (out.status.code(), v)
+}
+
+fn status(cfg_path: &std::path::Path) -> (Option<i32>, serde_json::Value) {
+    status_while(cfg_path, || {})
+}
+
+/// `hybridnav status --json` grades the set: degraded (2) without an MCU,
+/// healthy (0) once the MCU said hello, down (1) when the services are gone;
+/// counters come with their names. `hybridnav config check` names the file,
+/// line and key of a bad value.
+#[test]
+fn status_grades_the_set_and_config_check_locates_errors() {
+    let _x = exclusive();
+    // With the model: a fallback-only llm-worker reports itself degraded.
+    let mut rig = Rig::start(base_config(), "status", false);
+    let path = rig.services.config_path.clone();
+    let (code, v) = status(&path);
+    assert_eq!((code, v["health"].as_str()), (Some(2), Some("degraded")), "no MCU yet: {v}");
+    rig.mcu.send(&hello());
+    let mcu = &mut rig.mcu;
+    let (code, v) = status_while(&path, || {
+        mcu.send(&Message::Heartbeat(Heartbeat {
+            firmware: FIRMWARE_VERSION,
+            uptime_ms: 2_000,
+            counters: McuCounters { rx_frames: 3, ..McuCounters::default() },
+        }))
+    });
+    assert_eq!((code, v["health"].as_str()), (Some(0), Some("healthy")), "{v}");
+    assert_eq!(v["mcu"]["counters"]["rx_frames"].as_u64(), Some(3), "{v}");
+    assert!(v["services"]["serial-ingress"]["counters"]["telemetry"].is_u64(), "named counters: {v}");
+    assert!(rig.services.stop(Duration::from_secs(5)));
+    let (code, v) = status(&path);
+    assert_eq!((code, v["health"].as_str()), (Some(1), Some("down")), "{v}");
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[bus]\nheartbeat_ms = 1000\n[llm]\nthreads = 0\n").unwrap();
+    let out = std::process::Command::new(hybridnav_harness::default_bin_dir().join("hybridnav"))
+        .args(["config", "check"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(err.contains("bad.toml:4: llm.threads"), "{err}");
+}
+
+/// What the services create is private to their user: the RAG store (and its
+/// WAL), a capture, and the supervisor's log directory stay unreadable to
+/// other accounts.
+#[test]
+fn the_files_the_services_create_are_private() {
+    use std::os::unix::fs::PermissionsExt;
+    let _x = exclusive();
+    let mut cfg = base_config();
+    cfg.llm.fallback_only = true;
+    let dir = tempfile::tempdir().unwrap();
+    let cap = dir.path().join("c.mcap");
+    cfg.serial.record = cap.display().to_string();
+    let mut rig = Rig::start(cfg, "modes", false);
+    rig.mcu.send(&hello());
+    rig.mcu.send(&trigger(77));
+    assert!(rig.mcu.final_advice(Duration::from_secs(3)).is_some());
+    let rag = std::path::PathBuf::from(&rig.services.config.rag.path);
+    let mut files = vec![rag.clone(), cap.clone()];
+    let wal = rag.with_extension("sqlite-wal");
+    if wal.exists() {
+        files.push(wal);
+    }
+    for f in &files {
+        let mode = std::fs::metadata(f).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode & 0o077, 0, "{} is mode {mode:o}: readable or writable by others", f.display());
+    }
 }

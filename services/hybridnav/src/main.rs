@@ -6,13 +6,25 @@
 //! file on and `--port` to serial-ingress. A child that dies is restarted after
 //! a delay that doubles from `restart_min_ms` to `restart_max_ms` (back to the
 //! minimum once it has run `stable_after_ms`); every death and restart is
-//! logged. SIGINT/SIGTERM stop all children: SIGTERM first, SIGKILL after
+//! logged. A child that is alive but **hung** — its heartbeats stopped for
+//! `supervisor.hang_timeout_ms` (a SIGSTOP, a stuck main loop) — is killed
+//! (SIGKILL) and restarted like a dead one, so a hang is restarted within
+//! `hang_timeout_ms` + the restart delay. A child gets `startup_grace_ms`
+//! before its first heartbeat counts as missing. SIGINT/SIGTERM stop all children: SIGTERM first, SIGKILL after
 //! `stop_timeout_ms`.
 //!
-//! `hybridnav status [--config FILE]` listens to the `heartbeat` topic and
-//! prints each service's health and counters; it exits non-zero when one of the
-//! four is missing or stopping. Under systemd (see `deploy/`) each service has
-//! its own unit and the supervisor is not used; `status` works either way.
+//! `hybridnav status [--config FILE] [--json]` listens to the `heartbeat` topic
+//! and prints each service's health, its named counters and the MCU's last
+//! Hello/Heartbeat (text, or one JSON object). Exit status: 0 healthy, 1 down
+//! (one of the four missing or stopping), 2 degraded (all four up, but one
+//! reports degraded or no MCU was seen). Under systemd (see `deploy/`) each
+//! service has its own unit and the supervisor is not used; `status` works
+//! either way.
+//!
+//! `hybridnav config check FILE` validates a config file and names the file,
+//! line and key of the problem. Every binary finds its config as users expect:
+//! `--config`, then `HYBRIDNAV_CONFIG`, then `/etc/hybridnav/hybridnav.toml`,
+//! then the defaults, and logs which it used.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -54,8 +66,41 @@ enum Cmd {
         /// How long to listen, ms (at least one heartbeat period).
         #[arg(long, default_value_t = 2500)]
         wait_ms: u64,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Configuration tools.
+    Config {
+        #[command(subcommand)]
+        what: ConfigCmd,
     },
 }
+
+#[derive(Subcommand, Debug)]
+enum ConfigCmd {
+    /// Validate a config file: every problem with its file, line and key.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+}
+
+/// `hybridnav status` exit codes.
+const EXIT_DOWN: i32 = 1;
+const EXIT_DEGRADED: i32 = 2;
+
+/// The names of [`BusMcuStatus::counters`], in `McuCounters` field order.
+const MCU_COUNTERS: [&str; 8] = [
+    "rx_frames",
+    "rx_errors",
+    "advice_applied",
+    "advice_refused",
+    "advice_ignored",
+    "telemetry_skipped",
+    "sensor_faults",
+    "safe_stop_steps",
+];
 
 struct Managed {
     name: &'static str,
@@ -65,6 +110,23 @@ struct Managed {
     restart_at: Option<Instant>,
     delay: Duration,
     restarts: u64,
+    /// Its last heartbeat (from its current process).
+    last_beat: Option<Instant>,
+    hangs: u64,
+}
+
+impl Managed {
+    /// Whether the running child has stopped beating: no heartbeat for
+    /// `timeout` (counted from the start plus `grace` before the first one).
+    fn hung(&self, timeout: Duration, grace: Duration, now: Instant) -> bool {
+        if self.child.is_none() || timeout.is_zero() {
+            return false;
+        }
+        match self.last_beat {
+            Some(t) => now.saturating_duration_since(t) > timeout,
+            None => now.saturating_duration_since(self.started) > grace + timeout,
+        }
+    }
 }
 
 fn bin_dir(cfg: &Config) -> anyhow::Result<PathBuf> {
@@ -83,6 +145,7 @@ fn spawn(dir: &Path, m: &mut Managed) {
             m.child = Some(c);
             m.started = Instant::now();
             m.restart_at = None;
+            m.last_beat = None;
         }
         Err(e) => {
             error!(service = m.name, path = %path.display(), error = %e, "cannot start; retrying");
@@ -96,6 +159,9 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
     let dir = bin_dir(cfg)?;
     let bus = Bus::open("hybridnav", &cfg.bus).context("cannot join the bus")?;
     let mut health = Health::new(&bus, "hybridnav", Duration::from_millis(cfg.bus.heartbeat_ms))?;
+    let beats: Subscriber<topic::Heartbeat> = bus.subscriber()?;
+    let hang = Duration::from_millis(cfg.supervisor.hang_timeout_ms);
+    let grace = Duration::from_millis(cfg.supervisor.startup_grace_ms);
     let min = Duration::from_millis(cfg.supervisor.restart_min_ms);
     let max = Duration::from_millis(cfg.supervisor.restart_max_ms);
     let stable = Duration::from_millis(cfg.supervisor.stable_after_ms);
@@ -111,7 +177,17 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
             {
                 args.extend(["--port".to_string(), p.clone()]);
             }
-            Managed { name, args, child: None, started: Instant::now(), restart_at: None, delay: min, restarts: 0 }
+            Managed {
+                name,
+                args,
+                child: None,
+                started: Instant::now(),
+                restart_at: None,
+                delay: min,
+                restarts: 0,
+                last_beat: None,
+                hangs: 0,
+            }
         })
         .collect();
     info!(bin_dir = %dir.display(), namespace = %cfg.bus.namespace, "hybridnav up");
@@ -120,7 +196,27 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
     }
     while !shutdown.requested() {
         std::thread::sleep(Duration::from_millis(50));
+        let now = Instant::now();
+        let _ = beats.drain(|_, h| {
+            if let Some(m) = set.iter_mut().find(|m| m.name == h.service())
+                && m.child.as_ref().is_some_and(|c| c.id() == h.pid)
+            {
+                m.last_beat = Some(now);
+            }
+        });
         for m in &mut set {
+            if m.hung(hang, grace, now)
+                && let Some(c) = m.child.as_mut()
+            {
+                m.hangs += 1;
+                warn!(
+                    service = m.name,
+                    pid = c.id(),
+                    silent_ms = hang.as_millis() as u64,
+                    "service hung (no heartbeats); killing it"
+                );
+                let _ = c.kill();
+            }
             if let Some(c) = m.child.as_mut() {
                 match c.try_wait() {
                     Ok(Some(status)) => {
@@ -141,6 +237,10 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
         }
         if health.due() {
             let counters: Vec<(&str, u64)> = set.iter().map(|m| (m.name, m.restarts)).collect();
+            // Restarts by service (what `loadgen replay` sums), and hangs killed.
+            let hangs: u64 = set.iter().map(|m| m.hangs).sum();
+            let mut counters = counters;
+            counters.push(("hangs", hangs));
             health.beat(state::OK, &counters);
         }
     }
@@ -170,73 +270,161 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
     Ok(())
 }
 
-fn status(cfg: &Config, wait: Duration) -> anyhow::Result<bool> {
+/// What `hybridnav status` saw.
+struct Seen {
+    services: BTreeMap<String, BusHeartbeat>,
+    mcu: Option<BusMcuStatus>,
+}
+
+fn listen(cfg: &Config, wait: Duration) -> anyhow::Result<Seen> {
     let bus = Bus::open("hybridnav-status", &cfg.bus).context("cannot join the bus")?;
     let hb: Subscriber<topic::Heartbeat> = bus.subscriber()?;
     let mcu: Subscriber<topic::Mcu> = bus.subscriber()?;
-    let mut latest: BTreeMap<String, (BusHeartbeat, Instant)> = BTreeMap::new();
-    let mut mcu_last: Option<BusMcuStatus> = None;
+    let mut services: BTreeMap<String, BusHeartbeat> = BTreeMap::new();
+    let mut last_mcu: Option<BusMcuStatus> = None;
     let end = Instant::now() + wait;
     while Instant::now() < end {
         let left = end.saturating_duration_since(Instant::now()).min(Duration::from_millis(100));
         hb.wait_and_drain(left, |_, h| {
-            let keep = latest.get(h.service()).is_none_or(|(old, _)| h.uptime_ms >= old.uptime_ms || h.pid != old.pid);
+            let keep = services.get(h.service()).is_none_or(|old| h.uptime_ms >= old.uptime_ms || h.pid != old.pid);
             if keep {
-                latest.insert(h.service().to_string(), (*h, Instant::now()));
+                services.insert(h.service().to_string(), *h);
             }
         })?;
-        mcu.drain(|_, m| mcu_last = Some(*m))?;
+        mcu.drain(|_, m| last_mcu = Some(*m))?;
     }
+    Ok(Seen { services, mcu: last_mcu })
+}
+
+fn state_name(s: u8) -> &'static str {
+    match s {
+        state::OK => "ok",
+        state::DEGRADED => "degraded",
+        _ => "stopping",
+    }
+}
+
+/// 0 healthy, [`EXIT_DOWN`], or [`EXIT_DEGRADED`] (see the crate docs).
+fn grade(seen: &Seen) -> i32 {
+    let down = SERVICES.iter().any(|n| seen.services.get(*n).is_none_or(|h| h.state == state::STOPPING));
+    let degraded = SERVICES.iter().any(|n| seen.services.get(*n).is_some_and(|h| h.state == state::DEGRADED));
+    if down {
+        EXIT_DOWN
+    } else if degraded || seen.mcu.is_none() {
+        EXIT_DEGRADED
+    } else {
+        0
+    }
+}
+
+fn status_json(cfg: &Config, seen: &Seen, code: i32) -> serde_json::Value {
+    let services: serde_json::Map<String, serde_json::Value> = SERVICES
+        .iter()
+        .copied()
+        .chain(["hybridnav"])
+        .filter_map(|n| {
+            let h = seen.services.get(n)?;
+            let counters: serde_json::Map<String, serde_json::Value> =
+                h.counters().iter().map(|c| (c.name().to_string(), c.value.into())).collect();
+            Some((
+                n.to_string(),
+                serde_json::json!({"state": state_name(h.state), "pid": h.pid, "uptime_ms": h.uptime_ms, "counters": counters}),
+            ))
+        })
+        .collect();
+    let mcu = seen.mcu.map(|m| {
+        let counters: serde_json::Map<String, serde_json::Value> =
+            MCU_COUNTERS.iter().zip(m.counters).map(|(k, v)| (k.to_string(), v.into())).collect();
+        serde_json::json!({
+            "firmware": format!("{}.{}.{}", m.firmware[0], m.firmware[1], m.firmware[2]),
+            "uptime_ms": m.uptime_ms,
+            "counters": counters,
+        })
+    });
+    let health = match code {
+        0 => "healthy",
+        EXIT_DEGRADED => "degraded",
+        _ => "down",
+    };
+    let missing: Vec<&str> = SERVICES.iter().copied().filter(|n| !seen.services.contains_key(*n)).collect();
+    serde_json::json!({
+        "namespace": cfg.bus.namespace,
+        "health": health,
+        "services": services,
+        "missing": missing,
+        "mcu": mcu,
+    })
+}
+
+fn status_text(cfg: &Config, seen: &Seen) {
     println!("namespace {}", cfg.bus.namespace);
     println!("{:<20} {:<9} {:>8} {:>10}  counters", "service", "state", "pid", "uptime_s");
-    let mut healthy = true;
     for name in SERVICES.iter().copied().chain(["hybridnav"]) {
-        match latest.get(name) {
-            Some((h, _)) => {
-                let st = match h.state {
-                    state::OK => "ok",
-                    state::DEGRADED => "degraded",
-                    _ => "stopping",
-                };
-                if h.state == state::STOPPING && SERVICES.contains(&name) {
-                    healthy = false;
-                }
+        match seen.services.get(name) {
+            Some(h) => {
                 let c: Vec<String> = h.counters().iter().map(|c| format!("{}={}", c.name(), c.value)).collect();
-                println!("{:<20} {:<9} {:>8} {:>10.1}  {}", name, st, h.pid, h.uptime_ms as f64 / 1000.0, c.join(" "));
+                println!(
+                    "{:<20} {:<9} {:>8} {:>10.1}  {}",
+                    name,
+                    state_name(h.state),
+                    h.pid,
+                    h.uptime_ms as f64 / 1000.0,
+                    c.join(" ")
+                );
             }
             None if name == "hybridnav" => {}
-            None => {
-                healthy = false;
-                println!("{name:<20} {:<9}", "missing");
-            }
+            None => println!("{name:<20} {:<9}", "missing"),
         }
     }
-    match mcu_last {
-        Some(m) => println!(
-            "mcu: firmware {}.{}.{} uptime {:.1} s counters {:?}",
-            m.firmware[0],
-            m.firmware[1],
-            m.firmware[2],
-            m.uptime_ms as f64 / 1000.0,
-            m.counters
-        ),
+    match seen.mcu {
+        Some(m) => {
+            let c: Vec<String> = MCU_COUNTERS.iter().zip(m.counters).map(|(k, v)| format!("{k}={v}")).collect();
+            println!(
+                "mcu: firmware {}.{}.{} uptime {:.1} s {}",
+                m.firmware[0],
+                m.firmware[1],
+                m.firmware[2],
+                m.uptime_ms as f64 / 1000.0,
+                c.join(" ")
+            );
+        }
         None => println!("mcu: no hello or heartbeat seen"),
     }
-    Ok(healthy)
 }
 
 fn main() -> anyhow::Result<()> {
+    hybridnav_service::private_files();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    if let Cmd::Config { what: ConfigCmd::Check { file } } = &cli.command {
+        return match Config::check_file(file) {
+            Ok(_) => {
+                println!("{}: ok", file.display());
+                Ok(())
+            }
+            Err(e) => {
+                eprintln!("{e}");
+                std::process::exit(EXIT_DOWN)
+            }
+        };
+    }
+    let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "hybridnav");
     match cli.command {
-        Cmd::Up { port } => up(&cfg, cli.config.as_deref(), port),
-        Cmd::Status { wait_ms } => {
-            if status(&cfg, Duration::from_millis(wait_ms))? {
-                Ok(())
-            } else {
-                std::process::exit(1)
-            }
+        Cmd::Up { port } => {
+            info!(config = %source, "configuration");
+            up(&cfg, cli.config.as_deref(), port)
         }
+        Cmd::Status { wait_ms, json } => {
+            let seen = listen(&cfg, Duration::from_millis(wait_ms))?;
+            let code = grade(&seen);
+            if json {
+                println!("{}", status_json(&cfg, &seen, code));
+            } else {
+                println!("config {source}");
+                status_text(&cfg, &seen);
+            }
+            std::process::exit(code)
+        }
+        Cmd::Config { .. } => Ok(()),
     }
 }

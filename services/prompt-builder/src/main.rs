@@ -264,9 +264,11 @@ fn run(cfg: Config) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
+    hybridnav_service::private_files();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "prompt-builder");
+    tracing::info!(config = %source, "configuration");
     let r = run(cfg);
     if let Err(e) = &r {
         error!(error = format!("{e:#}"), "prompt-builder failed");

@@ -14,16 +14,44 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// Loads the config file (or the defaults without one), naming the file in errors.
-pub fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
-    Config::load_or_default(path).context("configuration refused")
+/// Finds and loads the config as users expect — `--config`, then
+/// `HYBRIDNAV_CONFIG`, then `/etc/hybridnav/hybridnav.toml`, then the defaults
+/// ([`Config::discover`]) — naming the file in errors; returns where it came
+/// from, for the start-up log.
+pub fn load_config(path: Option<&Path>) -> anyhow::Result<(Config, hybridnav_config::Source)> {
+    Config::discover(path).context("configuration refused")
+}
+
+/// Makes every file this process creates private to its user (umask 0077):
+/// the RAG store, captures, logs. iceoryx2's own files are owner-only already;
+/// under systemd the units set `UMask=0077` too. Called first by every binary.
+pub fn private_files() {
+    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
 }
 
 /// Installs the `tracing` subscriber: `RUST_LOG` filter (default `info`), text or
-/// JSON lines on stderr, each line tagged with the service name.
+/// JSON lines on stderr, each line tagged with the service name. Under systemd
+/// (`JOURNAL_STREAM` set: stderr is the journal) events go to journald natively
+/// instead, with their level as the journal priority (ERROR → 3, WARN → 4,
+/// INFO → 6, DEBUG/TRACE → 7) and `SYSLOG_IDENTIFIER=hybridnav-<service>`, so
+/// `journalctl -p warning` works; if the journal socket cannot be opened, the
+/// text or JSON lines on stderr are kept.
 pub fn init_logging(cfg: &LogConfig, service: &'static str) {
     use tracing_subscriber::EnvFilter;
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        match tracing_journald::layer() {
+            Ok(journal) => {
+                let journal = journal.with_syslog_identifier(format!("hybridnav-{service}"));
+                let _ = tracing_subscriber::registry().with(filter).with(journal).try_init();
+                tracing::debug!(service, "logging to the journal");
+                return;
+            }
+            Err(e) => eprintln!("{service}: journald unavailable ({e}); logging to stderr"),
+        }
+    }
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false);
     // A second init (tests calling main twice) is harmless: keep the first.
     let _ = match cfg.format {
@@ -107,6 +135,7 @@ impl Health {
         if let Err(e) = self.publisher.publish(&hb, 0) {
             tracing::warn!(error = %e, "heartbeat not published");
         }
+        systemd_notify(self.last.is_none(), state);
         self.last = Some(Instant::now());
     }
 
@@ -115,6 +144,27 @@ impl Health {
         if self.due() {
             self.beat(state, counters);
         }
+    }
+}
+
+/// Under systemd (`Type=notify`, `NOTIFY_SOCKET` set) every heartbeat is also
+/// a watchdog ping (`WATCHDOG=1`, so `WatchdogSec` restarts a service whose
+/// main loop hangs) and the first one says `READY=1`; a stopping service says
+/// `STOPPING=1`. Without systemd this does nothing.
+fn systemd_notify(first: bool, state: u8) {
+    use sd_notify::NotifyState;
+    if std::env::var_os("NOTIFY_SOCKET").is_none() {
+        return;
+    }
+    let mut states = vec![NotifyState::Watchdog];
+    if first {
+        states.push(NotifyState::Ready);
+    }
+    if state == crate::state::STOPPING {
+        states.push(NotifyState::Stopping);
+    }
+    if let Err(e) = sd_notify::notify(false, &states) {
+        tracing::warn!(error = %e, "systemd notification failed");
     }
 }
 

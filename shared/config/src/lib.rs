@@ -271,6 +271,13 @@ pub struct SupervisorConfig {
     pub stop_timeout_ms: u64,
     /// Directory of the service binaries; empty: next to the `hybridnav` binary.
     pub bin_dir: String,
+    /// A running service whose heartbeats stop for this long is hung: it is
+    /// killed and restarted like a dead one, ms. Default 5000 (five heartbeats
+    /// at the default period); 0 turns the check off.
+    pub hang_timeout_ms: u64,
+    /// Time a started service gets before its first heartbeat, on top of
+    /// `hang_timeout_ms`, ms. Default 30 000 (a model loading on a Pi).
+    pub startup_grace_ms: u64,
 }
 
 impl Default for SupervisorConfig {
@@ -281,6 +288,8 @@ impl Default for SupervisorConfig {
             stable_after_ms: 30_000,
             stop_timeout_ms: 3_000,
             bin_dir: String::new(),
+            hang_timeout_ms: 5_000,
+            startup_grace_ms: 30_000,
         }
     }
 }
@@ -326,6 +335,70 @@ pub struct Config {
     pub log: LogConfig,
 }
 
+/// The config a deployment installs (`deploy/`), found when no `--config` and
+/// no `HYBRIDNAV_CONFIG` name one.
+pub const SYSTEM_CONFIG: &str = "/etc/hybridnav/hybridnav.toml";
+
+/// Where [`Config::discover`] found the config.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// `--config FILE`.
+    Flag(PathBuf),
+    /// `HYBRIDNAV_CONFIG`.
+    Env(PathBuf),
+    /// [`SYSTEM_CONFIG`].
+    System(PathBuf),
+    /// No file: the defaults.
+    Defaults,
+}
+
+impl std::fmt::Display for Source {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Source::Flag(p) => write!(f, "{} (--config)", p.display()),
+            Source::Env(p) => write!(f, "{} (HYBRIDNAV_CONFIG)", p.display()),
+            Source::System(p) => write!(f, "{} (system config)", p.display()),
+            Source::Defaults => f.write_str("the defaults (no config file)"),
+        }
+    }
+}
+
+/// A problem in a config file, located.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{file}{}{}: {message}", line.map(|l| format!(":{l}")).unwrap_or_default(), key.as_ref().map(|k| format!(": {k}")).unwrap_or_default())]
+pub struct CheckError {
+    /// The file.
+    pub file: String,
+    /// Line (1-based), when known.
+    pub line: Option<usize>,
+    /// `section.key`, when the problem is a value.
+    pub key: Option<String>,
+    /// What is wrong.
+    pub message: String,
+}
+
+/// The line of `section.key` in a TOML text: the first `key =` after the
+/// `[section]` header (or the section header itself for a table-valued key).
+fn line_of(text: &str, dotted: &str) -> Option<usize> {
+    let (section, key) = dotted.split_once('.')?;
+    let mut in_section = false;
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim();
+        if t.starts_with('[') {
+            let name = t.trim_start_matches('[').trim_end_matches(']').trim();
+            in_section = name == section;
+            if name == dotted {
+                return Some(i + 1);
+            }
+            continue;
+        }
+        if in_section && t.split('=').next().is_some_and(|k| k.trim() == key) {
+            return Some(i + 1);
+        }
+    }
+    None
+}
+
 fn check(ok: bool, key: &'static str, message: impl FnOnce() -> String) -> Result<(), ConfigError> {
     if ok { Ok(()) } else { Err(ConfigError::Invalid { key, message: message() }) }
 }
@@ -348,6 +421,53 @@ impl Config {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
         Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Finds the config as users expect: `explicit` (a `--config` flag), else
+    /// the file named by `HYBRIDNAV_CONFIG`, else [`SYSTEM_CONFIG`] if it
+    /// exists, else the defaults. Returns it with where it came from.
+    pub fn discover(explicit: Option<&Path>) -> Result<(Config, Source), ConfigError> {
+        if let Some(p) = explicit {
+            return Ok((Self::load(p)?, Source::Flag(p.to_path_buf())));
+        }
+        if let Some(p) = std::env::var_os("HYBRIDNAV_CONFIG").filter(|v| !v.is_empty()) {
+            let p = PathBuf::from(p);
+            return Ok((Self::load(&p)?, Source::Env(p)));
+        }
+        let sys = Path::new(SYSTEM_CONFIG);
+        if sys.is_file() {
+            return Ok((Self::load(sys)?, Source::System(sys.to_path_buf())));
+        }
+        Ok((Config::default(), Source::Defaults))
+    }
+
+    /// Checks a file and says where each problem is: TOML syntax and unknown
+    /// keys come with toml's line and column; a value out of range with the
+    /// line of its key in the file.
+    pub fn check_file(path: &Path) -> Result<Config, CheckError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| CheckError {
+            file: file.clone(),
+            line: None,
+            key: None,
+            message: e.to_string(),
+        })?;
+        match toml::from_str::<Config>(&text) {
+            Err(e) => {
+                // 1-based: the newlines before the span's start, plus one.
+                let line = e
+                    .span()
+                    .map(|sp| text.as_bytes()[..sp.start.min(text.len())].iter().filter(|&&b| b == b'\n').count() + 1);
+                Err(CheckError { file, line, key: None, message: e.message().to_string() })
+            }
+            Ok(cfg) => match cfg.validate() {
+                Ok(()) => Ok(cfg),
+                Err(ConfigError::Invalid { key, message }) => {
+                    Err(CheckError { file, line: line_of(&text, key), key: Some(key.to_string()), message })
+                }
+                Err(other) => Err(CheckError { file, line: None, key: None, message: other.to_string() }),
+            },
+        }
     }
 
     /// Loads `path` if given, else the defaults.
@@ -396,6 +516,13 @@ impl Config {
         range("supervisor.restart_min_ms", self.supervisor.restart_min_ms, 1, 60_000)?;
         range("supervisor.restart_max_ms", self.supervisor.restart_max_ms, self.supervisor.restart_min_ms, 3_600_000)?;
         range("supervisor.stop_timeout_ms", self.supervisor.stop_timeout_ms, 10, 600_000)?;
+        range("supervisor.hang_timeout_ms", self.supervisor.hang_timeout_ms, 0, 600_000)?;
+        range("supervisor.startup_grace_ms", self.supervisor.startup_grace_ms, 0, 600_000)?;
+        check(
+            self.supervisor.hang_timeout_ms == 0 || self.supervisor.hang_timeout_ms >= 2 * self.bus.heartbeat_ms,
+            "supervisor.hang_timeout_ms",
+            || format!("must be 0 or at least two heartbeats ({} ms)", 2 * self.bus.heartbeat_ms),
+        )?;
         Ok(())
     }
 }
@@ -416,6 +543,24 @@ mod tests {
         let c = Config::from_toml(text, "deploy/hybridnav.toml").unwrap();
         assert_eq!(c.bus.iceoryx2_config, "/etc/hybridnav/iceoryx2.toml");
         assert_eq!(c.llm.threads, 3);
+    }
+
+    #[test]
+    fn a_checked_file_names_the_file_line_and_key_of_the_problem() {
+        let dir = std::env::temp_dir().join(format!("hybridnav-config-check-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("c.toml");
+        std::fs::write(&f, "[bus]\nheartbeat_ms = 1000\n\n[serial]\nport = \"/dev/x\"\nbaud = 7\n").unwrap();
+        let e = Config::check_file(&f).unwrap_err();
+        assert_eq!((e.line, e.key.as_deref()), (Some(6), Some("serial.baud")), "{e}");
+        assert!(e.to_string().contains("c.toml:6: serial.baud: must be between"), "{e}");
+        std::fs::write(&f, "[serial]\nbaud = 9600\nbaudrate = 1\n").unwrap();
+        let e = Config::check_file(&f).unwrap_err();
+        assert_eq!(e.line, Some(3), "{e}");
+        assert!(e.message.contains("baudrate"), "{e}");
+        std::fs::write(&f, "[serial]\nbaud = 9600\n").unwrap();
+        assert!(Config::check_file(&f).is_ok());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
