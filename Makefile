@@ -10,12 +10,13 @@ export CARGO_TERM_COLOR ?= never
 # Where cargo puts the binaries (CARGO_TARGET_DIR when set).
 BIN := $(or $(CARGO_TARGET_DIR),target)/debug
 
-.PHONY: help deps model build test lint fmt demo bench firmware firmware-qemu experiment experiment-quick train-dqn readme-check clean
+.PHONY: help deps model build test lint fmt demo bench soak firmware firmware-qemu experiment experiment-quick train-dqn readme-check clean
 
 help:
 	@echo "make demo           simulated robot + real services + local LLM, report in out/demo/"
 	@echo "make test           fmt, clippy, every test, the QEMU firmware check"
 	@echo "make bench          criterion and HDR benchmarks (figures in docs/benchmarks.md)"
+	@echo "make soak           the captures through the services for SOAK_MINUTES (20), out/soak/"
 	@echo "make firmware       build the STM32WB55 board binary, report flash/RAM"
 	@echo "make firmware-qemu  run the firmware under QEMU, report instructions per step"
 	@echo "make experiment     the paper's experiment, full profile (docs/results/; under 2 h on 2 cores)"
@@ -69,6 +70,11 @@ readme-check:
 bench: deps model
 	$(CARGO) build --release -p serial-ingress
 	$(CARGO) bench --workspace
+
+# The service set under the committed captures in a loop (docs/benchmarks.md).
+SOAK_MINUTES ?= 20
+soak: deps model build
+	$(BIN)/loadgen soak --minutes $(SOAK_MINUTES) --out out/soak
 
 firmware:
 	firmware/scripts/build-board.sh

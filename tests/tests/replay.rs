@@ -123,3 +123,37 @@ fn an_impossible_budget_or_one_without_samples_fails_the_replay() {
     assert_eq!((b[1]["status"].as_str(), b[1]["samples"].as_u64()), (Some("no samples"), Some(0)), "{r}");
     assert_eq!(r["ok"], false);
 }
+
+/// `loadgen soak`, briefly: the captures in a loop through the real services,
+/// sampled; every process is measured at every sample, the model answers,
+/// nothing is lost, and the report and plots are written.
+#[test]
+fn a_short_soak_samples_every_process_and_loses_nothing() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = Command::new(hybridnav_harness::default_bin_dir().join("loadgen"))
+        .current_dir(root())
+        .args(["soak", "--minutes", "0.3", "--sample-s", "6", "--out"])
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("soak.json")).unwrap()).unwrap();
+    let samples = r["samples"].as_array().unwrap();
+    assert!(samples.len() >= 3, "{r}");
+    for s in samples {
+        for p in ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator"] {
+            assert!(s["processes"][p]["rss_kb"].as_u64().unwrap_or(0) > 0, "{p}: {s}");
+            assert!(s["processes"][p]["fds"].as_u64().unwrap_or(0) > 0, "{p}: {s}");
+        }
+    }
+    let last = samples.last().unwrap();
+    assert!(last["triggers"].as_u64().unwrap() > 0 && last["advice_llm"].as_u64().unwrap() > 0, "{last}");
+    assert_eq!(r["frames_lost"], 0);
+    assert!(r["trigger_to_advice"]["count"].as_u64().unwrap() > 0);
+    assert!(last["store_bytes"].as_u64().unwrap() > 0, "{last}");
+    assert!(tmp.path().join("latency.svg").is_file() && tmp.path().join("rss.svg").is_file());
+}

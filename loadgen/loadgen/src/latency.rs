@@ -68,6 +68,15 @@ impl Latencies {
         self.hists.get(path)
     }
 
+    /// Adds `other`'s samples to these (a soak's windows into its total).
+    pub fn merge(&mut self, other: &Latencies) {
+        for (k, h) in &mut self.hists {
+            if let Some(o) = other.hists.get(k) {
+                let _ = h.add(o);
+            }
+        }
+    }
+
     /// Summaries of every path.
     pub fn summary(&self) -> BTreeMap<String, LatencySummary> {
         self.hists

@@ -7,6 +7,10 @@
 //! * `loadgen replay`: a capture through the real services with latency
 //!   budgets; exits non-zero on a broken budget, a lost frame or an unanswered
 //!   trigger.
+//! * `loadgen soak`: the committed captures through the real services in a
+//!   loop for a stated time; memory, descriptors, store size, drops, restarts
+//!   and latency over time (`make soak`).
+//! * `loadgen oracle`: agreement and regret per situation from decision files.
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
 
@@ -21,6 +25,7 @@ mod oracle;
 mod plot;
 mod replay;
 mod sim;
+mod soak;
 mod train_dqn;
 
 use anyhow::{Context, bail};
@@ -52,6 +57,9 @@ enum Command {
     /// Summarise oracle-labelled decisions (`sim --oracle --decisions` files):
     /// agreement and regret per situation, and the margin calibration they give.
     Oracle(OracleArgs),
+    /// Soak: the committed captures through the real services in a loop for a
+    /// stated time; memory, descriptors, store size, drops and latency over time.
+    Soak(soak::SoakArgs),
 }
 
 #[derive(Args, Debug, Clone)]
@@ -401,6 +409,62 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
     Ok(r.ok)
 }
 
+fn cmd_soak(a: soak::SoakArgs) -> anyhow::Result<bool> {
+    let r = soak::run(&a)?;
+    let json = a.out.join("soak.json");
+    write_json(&json, &r)?;
+    println!("soak: {:.0} s over {} captures, {} samples", r.seconds, r.captures.len(), r.samples.len());
+    println!(
+        "{:>7} {:>6} {:>9} {:>8} {:>9} {:>9} {:>10} {:>8}",
+        "t_s", "loops", "frames", "triggers", "p50_ms", "p99_ms", "store_kb", "restarts"
+    );
+    for s in &r.samples {
+        let l = &s.trigger_to_advice;
+        println!(
+            "{:>7.0} {:>6} {:>9} {:>8} {:>9.1} {:>9.1} {:>10} {:>8}",
+            s.t_s,
+            s.loops,
+            s.frames_sent,
+            s.triggers,
+            l.p50 as f64 / 1000.0,
+            l.p99 as f64 / 1000.0,
+            s.store_bytes / 1024,
+            s.restarts
+        );
+    }
+    if let (Some(first), Some(last)) = (r.samples.first(), r.samples.last()) {
+        println!(
+            "{:<20} {:>12} {:>12} {:>6} {:>6} {:>6} {:>8}",
+            "process", "rss_start_kb", "rss_end_kb", "fds0", "fds1", "drops", "bounded"
+        );
+        for (name, e) in &last.processes {
+            let s = first.processes.get(name);
+            let fd = |x: Option<u64>| x.map_or("?".into(), |v| v.to_string());
+            println!(
+                "{name:<20} {:>12} {:>12} {:>6} {:>6} {:>6} {:>8}",
+                s.map_or(0, |s| s.rss_kb),
+                e.rss_kb,
+                fd(s.and_then(|s| s.fds)),
+                fd(e.fds),
+                e.drops,
+                r.growth.get(name).is_some_and(|g| g.bounded)
+            );
+        }
+    }
+    let t = &r.trigger_to_advice;
+    println!(
+        "trigger_to_advice n={} p50={} p99={} max={} us | frames lost {} | report {}",
+        t.count,
+        t.p50,
+        t.p99,
+        t.max,
+        r.frames_lost,
+        json.display()
+    );
+    println!("ok={}", r.ok);
+    Ok(r.ok)
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -416,5 +480,12 @@ fn main() -> anyhow::Result<()> {
         Command::Experiment(a) => experiment::run(a),
         Command::TrainDqn(a) => train_dqn::run(a),
         Command::Oracle(a) => cmd_oracle(a),
+        Command::Soak(a) => {
+            if cmd_soak(a)? {
+                Ok(())
+            } else {
+                std::process::exit(1)
+            }
+        }
     }
 }

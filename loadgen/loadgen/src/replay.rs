@@ -29,11 +29,11 @@ use hybridnav_capture::Direction;
 use hybridnav_config::Config;
 use hybridnav_firmware::dqn::{DEFAULT_BLOB, Mlp};
 use hybridnav_firmware::{Controller, ControllerConfig, GoalFix, PolicyKind, Readings};
-use hybridnav_harness::{Link, Monitor, ServiceOptions, ServiceSet};
+use hybridnav_harness::{Link, Monitor, Pty, ServiceOptions, ServiceSet};
 use hybridnav_protocol::{AdviceSource, Decoder, Message, Policy};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, channel};
@@ -101,7 +101,7 @@ pub struct ReplayReport {
 }
 
 /// A frame's identity on the bus: (topic, key).
-type Key = (&'static str, u64);
+pub(crate) type Key = (&'static str, u64);
 
 fn key_of(m: &Message) -> Option<Key> {
     match m {
@@ -116,7 +116,7 @@ fn key_of(m: &Message) -> Option<Key> {
 }
 
 /// Subscribes to the MCU topics in a thread; reports each sample's key and arrival.
-fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, Instant)>> {
+pub(crate) fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, Instant)>> {
     let (tx, rx) = channel();
     let (ready_tx, ready_rx) = channel::<anyhow::Result<()>>();
     std::thread::Builder::new().name("bus-probe".into()).spawn(move || {
@@ -175,7 +175,7 @@ fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiver<(Key, In
 }
 
 /// Restarts of the four services, from the supervisor's heartbeat.
-fn restarts(m: &Monitor) -> u64 {
+pub(crate) fn restarts(m: &Monitor) -> u64 {
     let c = m.counters("hybridnav");
     ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator"].iter().filter_map(|s| c.get(*s)).sum()
 }
@@ -190,16 +190,16 @@ fn decode_errors(m: &Monitor) -> u64 {
 
 /// The advice read back, matched to the triggers written.
 #[derive(Default)]
-struct Answers {
+pub(crate) struct Answers {
     decoder: Decoder,
     /// Triggers written and not answered yet: when.
-    open: HashMap<u32, Instant>,
+    pub(crate) open: HashMap<u32, Instant>,
     /// Triggers answered provisionally (anytime) whose final answer is awaited.
-    finals: HashMap<u32, Instant>,
-    received: u64,
-    llm: u64,
-    fallback: u64,
-    rules: u64,
+    pub(crate) finals: HashMap<u32, Instant>,
+    pub(crate) received: u64,
+    pub(crate) llm: u64,
+    pub(crate) fallback: u64,
+    pub(crate) rules: u64,
 }
 
 impl Answers {
@@ -241,12 +241,12 @@ impl Answers {
 
 /// The frames written, and their samples seen on the bus.
 #[derive(Default)]
-struct Ingestion {
+pub(crate) struct Ingestion {
     /// Last write time per key (for the hop) and how often each key was
     /// written (a key may repeat, e.g. two heartbeats of one uptime).
     written: HashMap<Key, (Instant, u64)>,
     seen: HashMap<Key, u64>,
-    sent: u64,
+    pub(crate) sent: u64,
 }
 
 impl Ingestion {
@@ -265,14 +265,14 @@ impl Ingestion {
         }
     }
 
-    fn ingested(&self) -> u64 {
+    pub(crate) fn ingested(&self) -> u64 {
         self.written.iter().map(|(k, (_, n))| (*n).min(self.seen.get(k).copied().unwrap_or(0))).sum()
     }
 }
 
 /// What the capture carried besides its frames.
-struct Sent {
-    triggers: u64,
+pub(crate) struct Sent {
+    pub(crate) triggers: u64,
     policy: Policy,
     distances: Vec<[u16; 3]>,
     seconds: f64,
@@ -281,7 +281,7 @@ struct Sent {
 /// Writes the capture's records with their timing (scaled by `speed`),
 /// taking in answers and bus samples meanwhile.
 #[allow(clippy::too_many_arguments)]
-fn send_records(
+pub(crate) fn send_records(
     records: &[hybridnav_capture::Record],
     speed: Option<f64>,
     mut corrupt: Option<&mut Corruptor>,
@@ -349,21 +349,62 @@ fn time_controller(policy: Policy, distances: &[[u16; 3]], lat: &mut Latencies) 
     Ok(())
 }
 
+/// The link to the services: those loadgen started on a pty (kept for as long
+/// as this lives), or those behind an existing port.
+pub(crate) struct Connected {
+    /// The services loadgen started, if it did (bind it: dropping it stops them).
+    pub(crate) _started: Option<(ServiceSet, Pty)>,
+    /// The serial link.
+    pub(crate) link: Link,
+    /// The services' config.
+    pub(crate) cfg: Config,
+}
+
+/// Opens `port`, or starts the service set on a fresh pty (model warm).
+pub(crate) fn connect(
+    port: Option<&str>,
+    service_config: &Config,
+    work_dir: &Path,
+    tag: &str,
+) -> anyhow::Result<Connected> {
+    match port {
+        Some(path) => Ok(Connected {
+            _started: None,
+            link: Link::open_port(path, service_config.serial.baud)?,
+            cfg: service_config.clone(),
+        }),
+        None => {
+            let opts = ServiceOptions::new(service_config.clone(), work_dir, tag);
+            let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(120), true)?;
+            let link = Link::open(&pty)?;
+            let cfg = set.config.clone();
+            Ok(Connected { _started: Some((set, pty)), link, cfg })
+        }
+    }
+}
+
+/// Waits for the last answers and bus samples: the advice deadline and a margin.
+pub(crate) fn settle(
+    cfg: &Config,
+    link: &Link,
+    bus: &Receiver<(Key, Instant)>,
+    ing: &mut Ingestion,
+    answers: &mut Answers,
+    lat: &mut Latencies,
+) {
+    let end = Instant::now() + Duration::from_millis(cfg.prompt.deadline_ms + 1500);
+    while Instant::now() < end && (answers.waiting() || ing.ingested() < ing.sent) {
+        ing.take(bus, lat);
+        answers.take(link, lat);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 /// Replays; returns the report (check `ok`).
 pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let cap = hybridnav_capture::read(&o.file).with_context(|| format!("cannot read capture {}", o.file.display()))?;
     let records: Vec<_> = cap.direction(Direction::McuToPi).cloned().collect();
-    // Started services (and their pty) are kept until the end of the run.
-    let (_started, mut link, cfg) = match &o.port {
-        Some(path) => (None, Link::open_port(path, o.service_config.serial.baud)?, o.service_config.clone()),
-        None => {
-            let opts = ServiceOptions::new(o.service_config.clone(), &o.work_dir, "replay");
-            let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(120), true)?;
-            let link = Link::open(&pty)?;
-            let cfg = set.config.clone();
-            (Some((set, pty)), link, cfg)
-        }
-    };
+    let Connected { _started, mut link, cfg } = connect(o.port.as_deref(), &o.service_config, &o.work_dir, "replay")?;
     let stop = Arc::new(AtomicBool::new(false));
     let bus_rx = probe(cfg.clone(), stop.clone())?;
     let mut monitor = Monitor::new(&cfg, "loadgen-replay-monitor")?;
@@ -377,13 +418,7 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let mut answers = Answers::default();
     let sent =
         send_records(&records, o.speed, corruptor.as_mut(), &mut link, &bus_rx, &mut ing, &mut answers, &mut lat)?;
-    // Wait for the last answers and samples: a deadline and a margin.
-    let end = Instant::now() + Duration::from_millis(cfg.prompt.deadline_ms + 1500);
-    while Instant::now() < end && (answers.waiting() || ing.ingested() < ing.sent) {
-        ing.take(&bus_rx, &mut lat);
-        answers.take(&link, &mut lat);
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    settle(&cfg, &link, &bus_rx, &mut ing, &mut answers, &mut lat);
     stop.store(true, Ordering::Relaxed);
     monitor.poll(Duration::from_millis(2 * cfg.bus.heartbeat_ms))?;
     let errors = decode_errors(&monitor).saturating_sub(errors_before);

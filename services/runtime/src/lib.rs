@@ -131,6 +131,8 @@ impl Health {
         if !all.iter().any(|(k, _)| *k == "rss_kb") {
             all.push(("rss_kb", rss_kb()));
         }
+        // More would be cut off the heartbeat unseen (a programming error).
+        debug_assert!(all.len() <= hybridnav_bus::MAX_COUNTERS, "{}: {} counters", self.service, all.len());
         let hb = BusHeartbeat::new(self.service, self.started.elapsed().as_millis() as u64, state, &all);
         if let Err(e) = self.publisher.publish(&hb, 0) {
             tracing::warn!(error = %e, "heartbeat not published");

@@ -806,13 +806,14 @@ impl BusCounter {
     }
 }
 
-/// Most counters one heartbeat carries.
-pub const MAX_COUNTERS: usize = 20;
+/// Most counters one heartbeat carries (the busiest service has 21; a
+/// service with more fails its debug builds in `Health::beat`).
+pub const MAX_COUNTERS: usize = 32;
 
 /// A service's health, published every `bus.heartbeat_ms`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("hybridnav::Heartbeat/v2")]
+#[type_name("hybridnav::Heartbeat/v3")]
 pub struct BusHeartbeat {
     /// Milliseconds since the service started.
     pub uptime_ms: u64,

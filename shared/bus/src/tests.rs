@@ -58,7 +58,7 @@ fn heartbeat_history_reaches_a_late_subscriber() {
     let mut got = Vec::new();
     sub.wait_and_drain(Duration::from_secs(1), |_, h| got.push((h.service().to_string(), h.uptime_ms))).unwrap();
     assert_eq!(got, vec![("svc-a".to_string(), 10), ("svc-a".to_string(), 20)]);
-    let h = BusHeartbeat::new("a-very-long-service-name-that-is-truncated-here", 1, 0, &[("x", 1); 20]);
+    let h = BusHeartbeat::new("a-very-long-service-name-that-is-truncated-here", 1, 0, &[("x", 1); MAX_COUNTERS + 3]);
     assert_eq!(h.service().len(), 32);
     assert_eq!(h.counters().len(), MAX_COUNTERS);
 }
