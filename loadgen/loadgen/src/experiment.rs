@@ -374,6 +374,9 @@ struct Plan {
     rows: Vec<Row>,
     reports: BTreeMap<String, Vec<SimReport>>,
     calibrations: BTreeMap<String, Vec<Calibration>>,
+    /// Per advised cell, the median final-answer latency of its store-filling
+    /// runs, ms: the model answering every trigger (nothing calibrated yet).
+    fill_latency_ms: BTreeMap<String, u64>,
     t0: Instant,
 }
 
@@ -453,7 +456,12 @@ impl Plan {
         if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
             self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
             let label = v.calibrate || v.oracle_examples;
-            let decisions = self.training_runs(&v, scenario, trained, &work, v.store_episodes, 2000, label)?;
+            let (decisions, reports) =
+                self.training_runs(&v, scenario, trained, &work, v.store_episodes, 2000, label)?;
+            let c = aggregate(&[], &reports.iter().collect::<Vec<_>>());
+            if c.model_latency_us.0 > 0 {
+                self.fill_latency_ms.insert(cell.clone(), c.model_latency_us.0 / 1000);
+            }
             write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
             if v.oracle_examples {
                 let n = import_oracle_examples(&work, &decisions)?;
@@ -463,7 +471,7 @@ impl Plan {
                 // Calibrated on the model as it will be measured: with the filled store.
                 let n = self.a.calibration_episodes;
                 self.say(format!("{cell}: calibrating, {n} episodes per training map"));
-                let decisions = self.training_runs(&v, scenario, trained, &work, n, 2500, true)?;
+                let (decisions, _) = self.training_runs(&v, scenario, trained, &work, n, 2500, true)?;
                 write_jsonl(
                     &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
                     &decisions,
@@ -517,7 +525,7 @@ impl Plan {
 
     /// `episodes` advised episodes on every training map (seeds from
     /// `seed_base`), in the cell's store; their decisions, oracle-labelled
-    /// when `label`.
+    /// when `label`, and their reports.
     #[allow(clippy::too_many_arguments)]
     fn training_runs(
         &self,
@@ -528,8 +536,9 @@ impl Plan {
         episodes: usize,
         seed_base: u64,
         label: bool,
-    ) -> anyhow::Result<Vec<crate::decisions::DecisionRecord>> {
+    ) -> anyhow::Result<(Vec<crate::decisions::DecisionRecord>, Vec<SimReport>)> {
         let mut decisions = Vec::new();
+        let mut reports = Vec::new();
         for (i, map) in self.a.train_maps.iter().enumerate() {
             let q_table = self.table_copy(trained, v, &format!("train-{i}"))?;
             let run = sim::run(&SimOptions {
@@ -543,13 +552,22 @@ impl Plan {
                 ..self.base(map, scenario, work.to_path_buf())?
             })?;
             decisions.extend(run.decisions);
+            reports.push(run.report);
         }
-        Ok(decisions)
+        Ok((decisions, reports))
     }
 
-    /// The Q+LLM cell's median model latency, ms (for the rules-delayed ablation).
+    /// The model's median answer latency, ms, for the rules-delayed ablation:
+    /// from the Q+LLM cell's store-filling runs, where the model answers every
+    /// trigger (the measured runs answer most with the rules at once once the
+    /// margins are calibrated, so their median says little about the model);
+    /// else from its measured runs.
     fn model_latency_ms(&self, scenario: ScenarioArg) -> Option<u64> {
-        let reps = self.reports.get(&format!("q-llm/{scenario:?}").to_lowercase())?;
+        let cell = format!("q-llm/{scenario:?}").to_lowercase();
+        if let Some(ms) = self.fill_latency_ms.get(&cell) {
+            return Some(*ms);
+        }
+        let reps = self.reports.get(&cell)?;
         let refs: Vec<&SimReport> = reps.iter().collect();
         let c = aggregate(&[], &refs);
         (c.model_latency_us.0 > 0).then_some(c.model_latency_us.0 / 1000)
@@ -985,6 +1003,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         rows: Vec::new(),
         reports: BTreeMap::new(),
         calibrations: BTreeMap::new(),
+        fill_latency_ms: BTreeMap::new(),
         t0: Instant::now(),
     };
     for scenario in &a.scenarios {
