@@ -10,29 +10,14 @@ use hdrhistogram::Histogram;
 use hybridnav_bus::{Bus, Subscriber, topic};
 use hybridnav_config::Config;
 use hybridnav_harness::{Link, Monitor, Pty, default_bin_dir, unique_namespace};
-use hybridnav_protocol::{Action, Message, Telemetry, encode_to_vec};
+use hybridnav_protocol::{Message, encode_to_vec};
 use serialport::SerialPort;
 use std::io::Read;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn telemetry(seq: u32) -> Vec<u8> {
-    encode_to_vec(&Message::Telemetry(Telemetry {
-        seq,
-        t_us: u64::from(seq) * 1000,
-        distances_mm: [500, 600, 700],
-        state: 40,
-        action: Action::Forward,
-        reward: 0.1,
-        q: [0.0; 4],
-        epsilon: 0.1,
-        alpha: 0.1,
-        speed: 1.0,
-        episode: 0,
-        step: seq,
-        flags: 0,
-    }))
-    .expect("encode")
+    encode_to_vec(&Message::Telemetry(hybridnav_advice::samples::telemetry(seq))).expect("encode")
 }
 
 fn report(name: &str, h: &Histogram<u64>) {

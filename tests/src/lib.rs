@@ -9,7 +9,7 @@
 
 use hybridnav_config::Config;
 use hybridnav_harness::{Link, Pty, ServiceOptions, ServiceSet, default_bin_dir};
-use hybridnav_protocol::{Action, Advice, Decoder, Message, Telemetry, encode_to_vec};
+use hybridnav_protocol::{Advice, Decoder, Message, encode_to_vec};
 use std::path::PathBuf;
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -25,24 +25,9 @@ pub fn exclusive() -> MutexGuard<'static, ()> {
     LOCK.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// A plain telemetry frame (free road ahead, driving forward), `seq` also its
-/// step and its time in 50 ms units.
+/// A plain telemetry frame ([`hybridnav_advice::samples::telemetry`]).
 pub fn telemetry(seq: u32) -> Message {
-    Message::Telemetry(Telemetry {
-        seq,
-        t_us: u64::from(seq) * 50_000,
-        distances_mm: [500, 600, 700],
-        state: 40,
-        action: Action::Forward,
-        reward: 0.1,
-        q: [0.0; 4],
-        epsilon: 0.1,
-        alpha: 0.1,
-        speed: 1.0,
-        episode: 0,
-        step: seq,
-        flags: 0,
-    })
+    Message::Telemetry(hybridnav_advice::samples::telemetry(seq))
 }
 
 /// The base config of the tests: the default model (absolute path), 200 ms

@@ -62,3 +62,41 @@ fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
     let by = r["advice_by_situation"].as_object().unwrap();
     assert!(by.values().any(|s| s["oracle"]["rules"]["n"].as_u64().unwrap_or(0) > 0), "{r}");
 }
+
+/// The committed labelled set (training-map decisions of the full experiment,
+/// `make experiment`, in `docs/results/decisions/`) stays readable by the
+/// current `loadgen oracle`: every line parses and every labelled decision is
+/// counted, so a change of the record format cannot silently orphan it.
+#[test]
+fn the_committed_labelled_set_reads_back() {
+    require_binaries();
+    let dir = root().join("docs/results/decisions");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with("-calibration.jsonl"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 4, "{files:?}");
+    let labelled: usize = files
+        .iter()
+        .map(|f| {
+            std::fs::read_to_string(f)
+                .unwrap()
+                .lines()
+                .filter(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["oracle"].is_object())
+                .count()
+        })
+        .sum();
+    assert!(labelled > 100, "{labelled}");
+    let out = Command::new(hybridnav_harness::default_bin_dir().join("loadgen"))
+        .arg("oracle")
+        .args(&files)
+        .arg("--calibrate")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains(&format!(", {labelled} oracle-labelled")), "{text}");
+    assert!(text.contains("| adaptive_speed |") && text.contains("| threshold |"), "{text}");
+}

@@ -159,7 +159,7 @@ pub enum EpisodeEnd {
 pub enum PolicyKind<'a> {
     /// Tabular Q-learning.
     QLearning,
-    /// A pre-trained DQN.
+    /// A DQN trained off-board (its blob says whether it was trained or hand-set).
     Dqn(Mlp<'a>),
 }
 

@@ -1,7 +1,7 @@
 //! # hybridnav-firmware — the MCU's real-time brain, hardware-independent
 //!
 //! This crate owns the 100 Hz control loop of the robot: three time-of-flight
-//! distances → a discrete state → tabular Q-learning (or a pre-trained DQN) →
+//! distances → a discrete state → tabular Q-learning (or a DQN trained off-board) →
 //! motor duties, plus the decision function that asks the Raspberry Pi for help
 //! and the safety shield through which the Pi's advice is applied. It is
 //! `#![no_std]`, has no allocator, and never blocks: the same code runs on the

@@ -120,6 +120,26 @@ pub mod samples {
         }
     }
 
+    /// A plain telemetry sample (free road ahead, driving forward); `seq` is
+    /// also its step and its time in 50 ms units.
+    pub fn telemetry(seq: u32) -> Telemetry {
+        Telemetry {
+            seq,
+            t_us: u64::from(seq) * 50_000,
+            distances_mm: [500, 600, 700],
+            state: 40,
+            action: Action::Forward,
+            reward: 0.1,
+            q: [0.0; 4],
+            epsilon: 0.1,
+            alpha: 0.1,
+            speed: 1.0,
+            episode: 0,
+            step: seq,
+            flags: 0,
+        }
+    }
+
     /// One trigger of every situation the policy uses: front 60 mm (close),
     /// front-left 900 mm, front-right 300 mm, goal 35° to the left.
     pub fn all(policy: Policy) -> Vec<Trigger> {

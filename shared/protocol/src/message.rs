@@ -146,7 +146,7 @@ impl Situation {
 pub enum Policy {
     /// Tabular Q-learning, learning on-line.
     QLearning = 0,
-    /// Inference of a pre-trained DQN.
+    /// Inference of a DQN trained off-board (or the hand-set one; the blob says which).
     Dqn = 1,
 }
 
