@@ -36,6 +36,7 @@ step "make firmware" make firmware
 step "make firmware-qemu" make firmware-qemu
 step "make experiment (quick)" make experiment-quick
 step "make train-dqn (quick)" make train-dqn EPISODES=20
+step "make soak (quick)" make soak SOAK_MINUTES=0.3
 left=$(git status --porcelain --untracked-files=all)
 if [ -n "$left" ]; then
   echo "untracked or changed files left in the tree:" >&2
