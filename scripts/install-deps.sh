@@ -12,6 +12,7 @@ if [ ${#packages[@]} -eq 0 ]; then
     libclang-dev      # bindgen for llama-cpp-sys-2
     fonts-dejavu-core # the font plotters draws with
     systemd           # systemd-analyze: tests/tests/deploy.rs scores the units offline
+    socat             # a null-modem pty pair: tests/tests/replay.rs tests --port
   )
 fi
 missing=()

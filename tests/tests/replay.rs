@@ -157,3 +157,66 @@ fn a_short_soak_samples_every_process_and_loses_nothing() {
     assert!(last["store_bytes"].as_u64().unwrap() > 0, "{last}");
     assert!(tmp.path().join("latency.svg").is_file() && tmp.path().join("rss.svg").is_file());
 }
+
+/// `--port`: loadgen against services it did not start, over a null-modem
+/// pair of ptys (socat, as a USB-serial loopback would be): a replay and a
+/// simulated Q+LLM episode both go through, every frame ingested and every
+/// trigger answered.
+#[test]
+fn replay_and_sim_work_against_services_behind_an_existing_port() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("pty-a"), tmp.path().join("pty-b"));
+    /// Kills socat whatever the test's outcome.
+    struct Killed(std::process::Child);
+    impl Drop for Killed {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _socat = Killed(
+        Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", a.display()))
+            .arg(format!("pty,raw,echo=0,link={}", b.display()))
+            .spawn()
+            .expect("socat missing: make deps installs it"),
+    );
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while !(a.exists() && b.exists()) && std::time::Instant::now() < end {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(a.exists() && b.exists(), "socat made no pty pair");
+    let opts = hybridnav_harness::ServiceOptions::new(hybridnav_e2e::base_config(), tmp.path().join("svc"), "port");
+    let set = hybridnav_harness::ServiceSet::start(&opts, a.to_str().unwrap()).unwrap();
+    set.wait_ready(std::time::Duration::from_secs(60), true).unwrap();
+    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
+    let port = b.to_str().unwrap();
+    let report = tmp.path().join("replay.json");
+    let out = Command::new(&loadgen)
+        .current_dir(root())
+        .args(["replay", "tests/captures/static-q-llm.mcap", "--speed", "10", "--port", port, "--config"])
+        .arg(&set.config_path)
+        .arg("--report-json")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["frames_ingested"], r["frames_sent"], "{r}");
+    assert!(r["advice_received"].as_u64().unwrap() > 0, "{r}");
+    let sim = tmp.path().join("sim.json");
+    let out = Command::new(&loadgen)
+        .current_dir(root())
+        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--method", "q-llm", "--episodes", "1"])
+        .args(["--seed", "4", "--port", port, "--config"])
+        .arg(&set.config_path)
+        .arg("--report-json")
+        .arg(&sim)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sim).unwrap()).unwrap();
+    assert!(r["advice_received"].as_u64().unwrap_or(0) > 0, "no advice through the port: {r}");
+}
