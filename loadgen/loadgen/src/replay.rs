@@ -177,7 +177,7 @@ pub(crate) fn probe(cfg: Config, stop: Arc<AtomicBool>) -> anyhow::Result<Receiv
 /// Restarts of the four services, from the supervisor's heartbeat.
 pub(crate) fn restarts(m: &Monitor) -> u64 {
     let c = m.counters("hybridnav");
-    ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator"].iter().filter_map(|s| c.get(*s)).sum()
+    hybridnav_harness::SERVICES.iter().filter_map(|s| c.get(*s)).sum()
 }
 
 fn decode_errors(m: &Monitor) -> u64 {

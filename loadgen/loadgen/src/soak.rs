@@ -316,7 +316,7 @@ pub fn run(a: &SoakArgs) -> anyhow::Result<SoakReport> {
     stop.store(true, Ordering::Relaxed);
     let growth = growth(&samples);
     let frames_lost = ing.sent.saturating_sub(ing.ingested());
-    let restarts = samples.last().map_or(0, |s| s.restarts) - samples[0].restarts;
+    let restarts = samples.last().map_or(0, |s| s.restarts).saturating_sub(samples[0].restarts);
     let ok = frames_lost == 0 && totals.unanswered == 0 && restarts == 0 && growth.values().all(|g| g.bounded);
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     plots(&a.out, &samples)?;
