@@ -324,7 +324,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                     if anytime(&cfg.llm, &job.req) {
                         // The rules answer now; the model's answer follows as the final one.
                         let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-                        if let Some(d) = worker::provisional(&job.req, id) {
+                        if let Some(d) = worker::provisional(&job.req, &cfg.llm, id) {
                             publish(&mut advice, &job, &d, &stats);
                         }
                     }

@@ -9,7 +9,7 @@
 //! its [`FallbackReason`].
 
 use crate::engine::{Engine, EngineError, Generation};
-use hybridnav_advice::{Answer, candidates, fallback, parse, to_advice};
+use hybridnav_advice::{Answer, candidates, fallback_with, parse, to_advice};
 use hybridnav_bus::{FallbackReason, PromptRequest, now_ns};
 use hybridnav_config::{Choice, LlmConfig};
 use hybridnav_protocol::{Advice, AdviceSource, Trigger};
@@ -127,8 +127,16 @@ pub struct Decision {
     pub margin: Option<f32>,
 }
 
-fn rules_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason, source: AdviceSource) -> Decision {
-    let a = fallback(t);
+/// What the rules answer, as a decision (`cfg.rules_speed` for AdaptiveSpeed).
+fn rules_decision(
+    t: &Trigger,
+    cfg: &LlmConfig,
+    round: u8,
+    advice_id: u32,
+    reason: FallbackReason,
+    source: AdviceSource,
+) -> Decision {
+    let a = fallback_with(t, cfg.rules_speed);
     Decision {
         advice: to_advice(t, &a, advice_id, round, source),
         answer: a.text(),
@@ -139,15 +147,15 @@ fn rules_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason
     }
 }
 
-fn fallback_decision(t: &Trigger, round: u8, advice_id: u32, reason: FallbackReason) -> Decision {
-    rules_decision(t, round, advice_id, reason, AdviceSource::Fallback)
+fn fallback_decision(t: &Trigger, cfg: &LlmConfig, round: u8, advice_id: u32, reason: FallbackReason) -> Decision {
+    rules_decision(t, cfg, round, advice_id, reason, AdviceSource::Fallback)
 }
 
 /// The provisional answer of anytime advice: the rules' at once, source `rules`.
 /// `None` for a request whose trigger does not decode.
-pub fn provisional(req: &PromptRequest, advice_id: u32) -> Option<Decision> {
+pub fn provisional(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Option<Decision> {
     let t = Trigger::try_from(&req.header.trigger).ok()?;
-    Some(rules_decision(&t, req.header.round, advice_id, FallbackReason::Anytime, AdviceSource::Rules))
+    Some(rules_decision(&t, cfg, req.header.round, advice_id, FallbackReason::Anytime, AdviceSource::Rules))
 }
 
 /// The deadline of a request as an `Instant`, `margin` earlier; `None` if passed.
@@ -168,14 +176,14 @@ pub fn decide(
     let t = Trigger::try_from(&req.header.trigger).ok()?;
     let round = req.header.round;
     let Some(deadline) = deadline_of(req, Duration::from_millis(cfg.deadline_margin_ms)) else {
-        return Some(fallback_decision(&t, round, advice_id, FallbackReason::Expired));
+        return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::Expired));
     };
     let Some(engine) = engine else {
-        return Some(fallback_decision(&t, round, advice_id, FallbackReason::NoModel));
+        return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::NoModel));
     };
     if cfg.margin_for(t.situation()).is_some_and(|m| m >= hybridnav_config::MARGIN_NEVER) {
         // Calibrated: the model never beat the rules here.
-        return Some(fallback_decision(&t, round, advice_id, FallbackReason::Margin));
+        return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::Margin));
     }
     let source = if round == 0 { AdviceSource::Llm } else { AdviceSource::Correction };
     // Corrections generate: their grammar excludes the answer that failed.
@@ -196,22 +204,22 @@ pub fn decide(
                 margin: None,
             },
             Err(_) => {
-                let mut d = fallback_decision(&t, round, advice_id, FallbackReason::Invalid);
+                let mut d = fallback_decision(&t, cfg, round, advice_id, FallbackReason::Invalid);
                 d.rejected = Some(g.text.clone());
                 d.generation = Some(g);
                 d
             }
         },
-        Err(e) => engine_failed(&t, round, advice_id, &e),
+        Err(e) => engine_failed(&t, cfg, round, advice_id, &e),
     })
 }
 
-fn engine_failed(t: &Trigger, round: u8, advice_id: u32, e: &EngineError) -> Decision {
+fn engine_failed(t: &Trigger, cfg: &LlmConfig, round: u8, advice_id: u32, e: &EngineError) -> Decision {
     let reason = match e {
         EngineError::Deadline(_) => FallbackReason::Deadline,
         EngineError::Llama(_) => FallbackReason::ModelError,
     };
-    fallback_decision(t, round, advice_id, reason)
+    fallback_decision(t, cfg, round, advice_id, reason)
 }
 
 /// The model's choice among the candidate answers that pass validation, by
@@ -235,7 +243,7 @@ fn score_choice(
     let sc = match engine.score(req.prefix(), req.tail(), &req.prefill, &conts, deadline) {
         Ok(Some(sc)) => sc,
         Ok(None) => return None,
-        Err(e) => return Some(engine_failed(t, 0, advice_id, &e)),
+        Err(e) => return Some(engine_failed(t, cfg, 0, advice_id, &e)),
     };
     let chosen = cands.get(sc.best)?;
     let generation = Generation {
@@ -246,7 +254,7 @@ fn score_choice(
         elapsed: sc.elapsed,
     };
     if cfg.margin_for(t.situation()).is_some_and(|th| sc.margin < th) {
-        let mut d = fallback_decision(t, 0, advice_id, FallbackReason::Margin);
+        let mut d = fallback_decision(t, cfg, 0, advice_id, FallbackReason::Margin);
         d.rejected = Some(chosen.text());
         d.generation = Some(generation);
         d.margin = Some(sc.margin);

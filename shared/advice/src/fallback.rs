@@ -10,7 +10,7 @@
 //! | QTableEnhancement | each listed entry: raise if its action is safe in its state, lower if it drives toward a close reading |
 //! | AdaptiveExploration | increase when the recent mean rewards are flat (spread < 0.02) and negative, else decrease |
 //! | LearningRateOptimization | decrease when TD errors flip sign in more than half the updates, else increase |
-//! | AdaptiveSpeed | 0.5 above density 0.6, 1.0 below 0.3, else 0.7 |
+//! | AdaptiveSpeed | 0.5 above density 0.6, 1.0 below 0.3, else 0.7 ([`DEFAULT_SPEEDS`]; `llm.rules_speed` changes them) |
 
 use crate::allowed_actions;
 use crate::answer::{Answer, Change, Q_STEP};
@@ -23,8 +23,18 @@ fn safe_turn(t: &Trigger, preferred: Action) -> Action {
     [preferred, other].into_iter().find(|a| allowed.contains(a)).unwrap_or(Action::Stop)
 }
 
-/// The fallback answer to `t`, decided on its [`crate::facts`].
+/// The rules' AdaptiveSpeed answers at high, medium and low obstacle density.
+pub const DEFAULT_SPEEDS: [f32; 3] = [0.5, 0.7, 1.0];
+
+/// The fallback answer to `t`, decided on its [`crate::facts`], with the
+/// default speed table.
 pub fn fallback(t: &Trigger) -> Answer {
+    fallback_with(t, DEFAULT_SPEEDS)
+}
+
+/// The fallback answer to `t` with `speeds` answering AdaptiveSpeed at high,
+/// medium and low obstacle density.
+pub fn fallback_with(t: &Trigger, speeds: [f32; 3]) -> Answer {
     let f = facts(t);
     let allowed = allowed_actions(t);
     match &t.context {
@@ -65,9 +75,9 @@ pub fn fallback(t: &Trigger) -> Answer {
             Answer::LearningRate(if f.td_oscillating == Some(true) { Change::Decrease } else { Change::Increase })
         }
         TriggerContext::AdaptiveSpeed { .. } => Answer::Speed(match f.density {
-            Some(Density::High) => 0.5,
-            Some(Density::Low) => 1.0,
-            Some(Density::Medium) | None => 0.7,
+            Some(Density::High) => speeds[0],
+            Some(Density::Low) => speeds[2],
+            Some(Density::Medium) | None => speeds[1],
         }),
     }
 }
@@ -137,6 +147,7 @@ mod tests {
         assert_eq!(fallback(of(Situation::AdaptiveExploration)), Answer::Exploration(Change::Increase));
         assert_eq!(fallback(of(Situation::LearningRateOptimization)), Answer::LearningRate(Change::Decrease));
         assert_eq!(fallback(of(Situation::AdaptiveSpeed)), Answer::Speed(0.5));
+        assert_eq!(fallback_with(of(Situation::AdaptiveSpeed), [0.3, 0.4, 0.9]), Answer::Speed(0.3));
         match fallback(of(Situation::QTableEnhancement)) {
             // state 12 = front medium / left medium / right close: forward is safe;
             // state 40 = all medium: left is safe.

@@ -160,6 +160,9 @@ pub struct LlmConfig {
     /// arrived, ms — the rules at the model's latency, an ablation that separates
     /// timing from content. Default 0.
     pub rules_delay_ms: u64,
+    /// The rule-based advisor's AdaptiveSpeed answers (share of top speed) at
+    /// high, medium and low obstacle density. Default `[0.5, 0.7, 1.0]`.
+    pub rules_speed: [f32; 3],
     /// How the model answers: `score` ranks the candidate answers by the
     /// model's own probabilities at the end of the prompt (one evaluation, no
     /// generation) where the candidates' first tokens tell them apart, and
@@ -214,6 +217,7 @@ impl Default for LlmConfig {
                 .map(String::from)
                 .to_vec(),
             rules_delay_ms: 0,
+            rules_speed: [0.5, 0.7, 1.0],
             choice: Choice::Score,
             min_margin: std::collections::BTreeMap::new(),
         }
@@ -510,6 +514,9 @@ impl Config {
             check(m.is_finite() && *m >= 0.0, "llm.min_margin", || format!("{n}: must be a number >= 0, got {m}"))?;
         }
         range("llm.rules_delay_ms", self.llm.rules_delay_ms, 0, 10_000)?;
+        for v in self.llm.rules_speed {
+            check(v.is_finite() && v > 0.0 && v <= 1.0, "llm.rules_speed", || format!("must be in (0, 1], got {v}"))?;
+        }
         range("feedback.max_correction_rounds", self.feedback.max_correction_rounds, 0, 8)?;
         range("feedback.report_every_s", self.feedback.report_every_s, 1, 3_600)?;
         range("feedback.outcome_timeout_ms", self.feedback.outcome_timeout_ms, 100, 600_000)?;
