@@ -28,7 +28,14 @@
 //! * ε falls linearly from `epsilon_start` to `epsilon_end` over the first
 //!   `epsilon_decay_share` of the episodes.
 //! * Optionally a teacher network acts in the first episodes (see
-//!   [`TrainConfig::teacher`]); the learner never copies it, it learns values.
+//!   [`TrainConfig::teacher`]), as in DQfD (Hester et al., *Deep Q-learning
+//!   from Demonstrations*, 2018): its greedy choices are kept apart as
+//!   demonstrations that are never overwritten, a share of every batch is drawn
+//!   from them, and on those the loss adds the large-margin term
+//!   `max_a [Q(s,a) + m·(a ≠ a_E)] − Q(s,a_E)` (weight `demo_weight`), so the
+//!   learner starts from the teacher's choices and TD learning improves on them
+//!   where its own experience says so. The learner's ε schedule starts after
+//!   the teacher's episodes, from `epsilon_start`.
 //! * The actor uses the firmware's own [`hybridnav_firmware::Mlp`] on a blob
 //!   exported from the online network every `actor_sync` updates, so what is
 //!   trained is exactly what the MCU will run.
@@ -104,6 +111,14 @@ pub struct TrainConfig {
     pub teacher: Option<Vec<u8>>,
     /// Episodes the teacher acts in.
     pub teacher_episodes: usize,
+    /// ε of the teacher while it acts (its random choices are not demonstrations).
+    pub teacher_epsilon: f32,
+    /// The large-margin loss's margin `m` (DQfD: 0.8).
+    pub demo_margin: f32,
+    /// The weight of the large-margin loss (DQfD's λ₂ = 1).
+    pub demo_weight: f32,
+    /// Share of every batch drawn from the demonstrations.
+    pub demo_share: f32,
 }
 
 impl Default for TrainConfig {
@@ -123,9 +138,13 @@ impl Default for TrainConfig {
             epsilon_end: 0.05,
             epsilon_decay_share: 0.6,
             timeout_s: 60.0,
-            name: "dqn-trained-v1".into(),
+            name: "dqn-trained-v2".into(),
             teacher: None,
             teacher_episodes: 0,
+            teacher_epsilon: 0.1,
+            demo_margin: 0.8,
+            demo_weight: 1.0,
+            demo_share: 0.25,
         }
     }
 }
@@ -159,6 +178,8 @@ pub struct Trained {
     pub updates: usize,
     /// Transitions collected.
     pub transitions: usize,
+    /// Of which the teacher's demonstrations.
+    pub demonstrations: usize,
 }
 
 struct Transition {
@@ -248,42 +269,69 @@ impl Eyes {
     }
 }
 
+/// The teacher acts in the first `teacher_episodes` episodes (when it exists).
+fn teacher_acts(cfg: &TrainConfig, episode: usize) -> bool {
+    cfg.teacher.is_some() && episode < cfg.teacher_episodes
+}
+
+/// ε of an episode: the teacher's while it acts, then the learner's schedule,
+/// falling linearly over `epsilon_decay_share` of the learner's episodes.
 fn epsilon_at(cfg: &TrainConfig, episode: usize) -> f32 {
-    let span = (cfg.episodes as f32 * cfg.epsilon_decay_share).max(1.0);
-    let t = (episode as f32 / span).min(1.0);
+    if teacher_acts(cfg, episode) {
+        return cfg.teacher_epsilon;
+    }
+    let first = if cfg.teacher.is_some() { cfg.teacher_episodes.min(cfg.episodes) } else { 0 };
+    let span = ((cfg.episodes - first) as f32 * cfg.epsilon_decay_share).max(1.0);
+    let t = ((episode - first) as f32 / span).min(1.0);
     cfg.epsilon_start + (cfg.epsilon_end - cfg.epsilon_start) * t
 }
 
-/// One double-DQN update on a sampled batch; returns the loss.
+/// The large-margin loss on demonstrations, `max_a [Q(s,a) + m·(a ≠ a_E)] − Q(s,a_E)`.
+fn margin_loss(q: &Tensor, a_e: &Tensor, margin: f32, dev: &Device) -> Result<Tensor, TrainError> {
+    let n = q.dim(0)?;
+    let idx = a_e.flatten_all()?.to_vec1::<u32>()?;
+    let m: Vec<f32> =
+        idx.iter().flat_map(|a| (0..N_ACTIONS as u32).map(move |k| if k == *a { 0.0 } else { margin })).collect();
+    let m = Tensor::from_vec(m, (n, N_ACTIONS), dev)?;
+    let best = (q + m)?.max(D::Minus1)?;
+    let taken = q.gather(a_e, 1)?.squeeze(1)?;
+    Ok((best - taken)?.mean_all()?)
+}
+
+/// One double-DQN update on a sampled batch (`batch[..demos]` are
+/// demonstrations, which add the large-margin loss); returns the loss.
 fn update(
     net: &Net,
     target: &[(Tensor, Tensor)],
     opt: &mut AdamW,
-    replay: &[Transition],
-    idx: &[usize],
-    gamma: f32,
+    batch: &[&Transition],
+    demos: usize,
+    cfg: &TrainConfig,
     dev: &Device,
 ) -> Result<f32, TrainError> {
-    let n = idx.len();
-    let flat = |f: &dyn Fn(&Transition) -> [f32; DQN_INPUTS]| -> Vec<f32> {
-        idx.iter().flat_map(|i| f(&replay[*i])).collect()
-    };
+    let n = batch.len();
+    let gamma = cfg.gamma;
+    let flat = |f: &dyn Fn(&Transition) -> [f32; DQN_INPUTS]| -> Vec<f32> { batch.iter().flat_map(|t| f(t)).collect() };
     let s = Tensor::from_vec(flat(&|t| t.s), (n, DQN_INPUTS), dev)?;
     let s2 = Tensor::from_vec(flat(&|t| t.s2), (n, DQN_INPUTS), dev)?;
-    let a = Tensor::from_vec(idx.iter().map(|i| replay[*i].a).collect::<Vec<u32>>(), (n, 1), dev)?;
-    let r = Tensor::from_vec(idx.iter().map(|i| replay[*i].r).collect::<Vec<f32>>(), n, dev)?;
-    let live =
-        Tensor::from_vec(idx.iter().map(|i| f32::from(u8::from(!replay[*i].terminal))).collect::<Vec<f32>>(), n, dev)?;
+    let a = Tensor::from_vec(batch.iter().map(|t| t.a).collect::<Vec<u32>>(), (n, 1), dev)?;
+    let r = Tensor::from_vec(batch.iter().map(|t| t.r).collect::<Vec<f32>>(), n, dev)?;
+    let live = Tensor::from_vec(batch.iter().map(|t| f32::from(u8::from(!t.terminal))).collect::<Vec<f32>>(), n, dev)?;
     let online = net.tensors();
     // Double DQN: the online network picks a', the target network values it.
     let next_a = Net::forward(&online, &s2)?.detach().argmax_keepdim(D::Minus1)?;
     let next_q = Net::forward(target, &s2)?.gather(&next_a, 1)?.squeeze(1)?;
     let y = (r + (next_q * live)?.affine(f64::from(gamma), 0.0)?)?.detach();
-    let q = Net::forward(&online, &s)?.gather(&a, 1)?.squeeze(1)?;
+    let q_all = Net::forward(&online, &s)?;
+    let q = q_all.gather(&a, 1)?.squeeze(1)?;
     // Huber: 0.5·min(|d|,1)² + (|d| − min(|d|,1)).
     let d = (q - y)?.abs()?;
     let m = d.clamp(0f32, 1f32)?;
-    let loss = ((m.sqr()? * 0.5)? + (d - m)?)?.mean_all()?;
+    let mut loss = ((m.sqr()? * 0.5)? + (d - m)?)?.mean_all()?;
+    if demos > 0 && cfg.demo_weight > 0.0 {
+        let je = margin_loss(&q_all.narrow(0, 0, demos)?, &a.narrow(0, 0, demos)?, cfg.demo_margin, dev)?;
+        loss = (loss + je.affine(f64::from(cfg.demo_weight), 0.0)?)?;
+    }
     opt.backward_step(&loss)?;
     Ok(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?)
 }
@@ -308,6 +356,7 @@ pub fn train(
     let ccfg = ControllerConfig::default();
     let agent_steps = usize::from(ccfg.learning.agent_period_steps.max(1));
     let mut replay: Vec<Transition> = Vec::with_capacity(cfg.replay.min(1 << 20));
+    let mut demos: Vec<Transition> = Vec::new();
     let mut next_slot = 0usize;
     let mut updates = 0usize;
     let mut transitions = 0usize;
@@ -325,11 +374,13 @@ pub fn train(
         let timeout_steps = (cfg.timeout_s * 10.0) as usize;
         let outcome = loop {
             let s = dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, prev);
+            let teacher = teacher_acts(cfg, ep);
             let actor = match &cfg.teacher {
-                Some(t) if ep < cfg.teacher_episodes => t.as_slice(),
+                Some(t) if teacher => t.as_slice(),
                 _ => actor_blob.as_slice(),
             };
-            let a = if rng.rand_float() < epsilon {
+            let explore = rng.rand_float() < epsilon;
+            let a = if explore {
                 Action::ALL[rng.rand_range(0..N_ACTIONS as u32) as usize]
             } else {
                 let mlp = Mlp::from_blob(actor).map_err(|_| TrainError::Shape(widths.clone()))?;
@@ -373,7 +424,9 @@ pub fn train(
                 s2: dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, a),
                 terminal,
             };
-            if replay.len() < cfg.replay {
+            if teacher && !explore {
+                demos.push(t);
+            } else if replay.len() < cfg.replay {
                 replay.push(t);
             } else {
                 replay[next_slot] = t;
@@ -381,9 +434,9 @@ pub fn train(
             }
             transitions += 1;
             prev = a;
-            if replay.len() >= cfg.warmup.max(cfg.batch) {
-                let idx: Vec<usize> = (0..cfg.batch).map(|_| rng.rand_range(0..replay.len() as u32) as usize).collect();
-                update(&net, &target, &mut opt, &replay, &idx, cfg.gamma, &dev)?;
+            if replay.len() + demos.len() >= cfg.warmup.max(cfg.batch) {
+                let batch = sample_batch(&replay, &demos, cfg, &mut rng);
+                update(&net, &target, &mut opt, &batch.0, batch.1, cfg, &dev)?;
                 updates += 1;
                 if updates.is_multiple_of(cfg.target_every.max(1)) {
                     target = net.snapshot()?;
@@ -400,7 +453,40 @@ pub fn train(
         progress(&log);
         logs.push(log);
     }
-    Ok(Trained { blob: net.blob(&widths, &cfg.name)?, episodes: logs, updates, transitions })
+    Ok(Trained {
+        blob: net.blob(&widths, &cfg.name)?,
+        episodes: logs,
+        updates,
+        transitions,
+        demonstrations: demos.len(),
+    })
+}
+
+/// A batch of `cfg.batch` uniform samples: first `demo_share` of it from the
+/// demonstrations (when there are any), the rest from the replay buffer (or
+/// all from the demonstrations while the buffer is empty). Returns the batch
+/// and how many of its first entries are demonstrations.
+fn sample_batch<'a>(
+    replay: &'a [Transition],
+    demos: &'a [Transition],
+    cfg: &TrainConfig,
+    rng: &mut oorandom::Rand32,
+) -> (Vec<&'a Transition>, usize) {
+    let n_demo = if demos.is_empty() {
+        0
+    } else if replay.is_empty() {
+        cfg.batch
+    } else {
+        ((cfg.batch as f32 * cfg.demo_share).round() as usize).min(cfg.batch)
+    };
+    let mut out = Vec::with_capacity(cfg.batch);
+    for _ in 0..n_demo {
+        out.push(&demos[rng.rand_range(0..demos.len() as u32) as usize]);
+    }
+    for _ in n_demo..cfg.batch {
+        out.push(&replay[rng.rand_range(0..replay.len() as u32) as usize]);
+    }
+    (out, n_demo)
 }
 
 #[cfg(test)]
@@ -445,5 +531,51 @@ mod tests {
         // Reproducible: the same seed gives the same bytes.
         let again = train(&mut [room()], &cfg, |_| {}).unwrap();
         assert_eq!(again.blob, t.blob);
+    }
+
+    #[test]
+    fn the_margin_loss_is_zero_only_when_the_demonstrated_action_leads_by_the_margin() {
+        let dev = Device::Cpu;
+        let q = Tensor::from_vec(vec![1f32, 2.0, 0.0, 0.0, 3.0, 1.0, 0.0, 0.0], (2, 4), &dev).unwrap();
+        let per = |a: u32| {
+            let a = Tensor::from_vec(vec![a, 0], (2, 1), &dev).unwrap();
+            margin_loss(&q, &a, 0.8, &dev).unwrap().to_scalar::<f32>().unwrap()
+        };
+        // Row 0 demonstrated forward: max(1, 2.8, 0.8, 0.8) − 1 = 1.8; row 1 leads by 2: 0.
+        assert!((per(0) - 0.9).abs() < 1e-6, "{}", per(0));
+        // Row 0 demonstrated left (2 leads 1 by 1 ≥ 0.8): 0.
+        assert!(per(1).abs() < 1e-6, "{}", per(1));
+    }
+
+    #[test]
+    fn demonstrations_teach_the_teachers_choice_even_where_it_is_not_the_best() {
+        // A teacher that always turns left, in a room whose goal is straight ahead.
+        let mut params = vec![0f32; 9 * 4 + 4];
+        params[9 * 4 + Action::Left.index()] = 1.0;
+        let mut buf = [0u8; 512];
+        let n = write_blob("left", &[9, 4], &params, 0, &mut buf).unwrap();
+        let cfg = TrainConfig {
+            episodes: 20,
+            hidden: vec![8],
+            warmup: 64,
+            timeout_s: 5.0,
+            teacher: Some(buf[..n].to_vec()),
+            teacher_episodes: 20,
+            teacher_epsilon: 0.0,
+            ..TrainConfig::default()
+        };
+        let t = train(&mut [room()], &cfg, |_| {}).unwrap();
+        assert!(t.demonstrations > 500, "{}", t.demonstrations);
+        let mlp = Mlp::from_blob(&t.blob).unwrap();
+        // On states like the ones it was shown, the learner turns left as taught.
+        let left = [(1400, 1900, 1900), (1000, 1500, 1800), (1900, 1900, 1900)]
+            .into_iter()
+            .flat_map(|(f, l, r)| [-1.0f32, 0.0, 1.0].map(move |b| (f, l, r, b)))
+            .filter(|(f, l, r, b)| {
+                let x = dqn_inputs([*f, *l, *r], 2000, Some(*b), Action::Left);
+                hybridnav_firmware::qlearning::argmax(&mlp.forward(&x)).0 == Action::Left
+            })
+            .count();
+        assert!(left >= 8, "{left} of 9");
     }
 }

@@ -40,10 +40,21 @@ pub struct TrainDqnArgs {
     /// Updates between target-network copies.
     #[arg(long, default_value_t = 1000)]
     target_every: usize,
-    /// Episodes in which the hand-set reactive network (the firmware's
-    /// baseline) acts instead of the learner, ε-greedily; 0: none.
-    #[arg(long, default_value_t = 0)]
+    /// Episodes in which the hand-set reactive network (`reactive-v1`, the
+    /// firmware's baseline) acts instead of the learner, ε-greedily; its
+    /// greedy choices become demonstrations (DQfD); 0: none. The shipped
+    /// blob was trained with 500.
+    #[arg(long, default_value_t = 500)]
     teacher_episodes: usize,
+    /// ε of the teacher while it acts.
+    #[arg(long, default_value_t = 0.1)]
+    teacher_epsilon: f32,
+    /// Weight of the large-margin loss on the teacher's demonstrations; 0: plain TD on them.
+    #[arg(long, default_value_t = 1.0)]
+    demo_weight: f32,
+    /// The learner's initial ε (after the teacher's episodes).
+    #[arg(long, default_value_t = 0.3)]
+    epsilon_start: f32,
     /// Where the blob goes.
     #[arg(long, default_value = "out/dqn/dqn-trained.bin")]
     out: PathBuf,
@@ -78,8 +89,11 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         gamma: a.gamma,
         lr: a.lr,
         target_every: a.target_every,
-        teacher: (a.teacher_episodes > 0).then(|| hybridnav_firmware::dqn::DEFAULT_BLOB.to_vec()),
+        teacher: (a.teacher_episodes > 0).then(|| hybridnav_firmware::dqn::REACTIVE_BLOB.to_vec()),
         teacher_episodes: a.teacher_episodes,
+        teacher_epsilon: a.teacher_epsilon,
+        demo_weight: a.demo_weight,
+        epsilon_start: a.epsilon_start,
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
@@ -113,7 +127,7 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         &stem.with_extension("json"),
         &serde_json::json!({
             "config": cfg, "maps": a.maps, "wall_time_s": wall_s, "updates": trained.updates,
-            "transitions": trained.transitions, "blob_bytes": trained.blob.len(),
+            "transitions": trained.transitions, "demonstrations": trained.demonstrations, "blob_bytes": trained.blob.len(),
             "blocks": blocks, "episodes": trained.episodes,
         }),
     )?;
