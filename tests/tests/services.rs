@@ -463,7 +463,11 @@ fn a_hung_service_is_restarted_when_its_heartbeats_stop() {
         }
     }
     assert!(answered, "no advice after the restart\n{}", rig.services.log());
-    assert!(m.wait_for("hybridnav", Duration::from_secs(3), |c| c.get("hangs") == Some(&1)).unwrap());
+    // The supervisor's heartbeat (1 s) carries the count; one hang, counted once.
+    let counted = m.wait_for("hybridnav", Duration::from_secs(5), |c| c.get("hangs").is_some_and(|h| *h >= 1)).unwrap();
+    let counters = m.counters("hybridnav");
+    assert!(counted, "the hang was not counted: {counters:?}\n{}", rig.services.log());
+    assert_eq!(counters.get("hangs"), Some(&1), "{counters:?}\n{}", rig.services.log());
 }
 
 /// The evaluator killed between an advice and its outcome: after the

@@ -113,13 +113,16 @@ struct Managed {
     /// Its last heartbeat (from its current process).
     last_beat: Option<Instant>,
     hangs: u64,
+    /// The current process was killed as hung and has not been reaped yet:
+    /// it is not counted or killed again.
+    killed: bool,
 }
 
 impl Managed {
     /// Whether the running child has stopped beating: no heartbeat for
     /// `timeout` (counted from the start plus `grace` before the first one).
     fn hung(&self, timeout: Duration, grace: Duration, now: Instant) -> bool {
-        if self.child.is_none() || timeout.is_zero() {
+        if self.child.is_none() || self.killed || timeout.is_zero() {
             return false;
         }
         match self.last_beat {
@@ -146,6 +149,7 @@ fn spawn(dir: &Path, m: &mut Managed) {
             m.started = Instant::now();
             m.restart_at = None;
             m.last_beat = None;
+            m.killed = false;
         }
         Err(e) => {
             error!(service = m.name, path = %path.display(), error = %e, "cannot start; retrying");
@@ -187,6 +191,7 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
                 restarts: 0,
                 last_beat: None,
                 hangs: 0,
+                killed: false,
             }
         })
         .collect();
@@ -209,6 +214,7 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
                 && let Some(c) = m.child.as_mut()
             {
                 m.hangs += 1;
+                m.killed = true;
                 warn!(
                     service = m.name,
                     pid = c.id(),
@@ -426,5 +432,38 @@ fn main() -> anyhow::Result<()> {
             std::process::exit(code)
         }
         Cmd::Config { .. } => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hung_child_is_counted_once_until_it_is_replaced() {
+        let Ok(child) = Command::new("sleep").arg("5").spawn() else { return };
+        let long_ago = Instant::now().checked_sub(Duration::from_secs(3)).unwrap_or_else(Instant::now);
+        let mut m = Managed {
+            name: "prompt-builder",
+            args: Vec::new(),
+            child: Some(child),
+            started: long_ago,
+            restart_at: None,
+            delay: Duration::from_millis(100),
+            restarts: 0,
+            last_beat: Some(long_ago),
+            hangs: 0,
+            killed: false,
+        };
+        let (timeout, grace) = (Duration::from_secs(1), Duration::ZERO);
+        assert!(m.hung(timeout, grace, Instant::now()), "silent for 3 s with a 1 s timeout");
+        // Killed but not reaped yet (a stopped process dies a little later):
+        // not hung again, so not counted or killed twice.
+        m.killed = true;
+        assert!(!m.hung(timeout, grace, Instant::now()));
+        if let Some(c) = m.child.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
     }
 }
