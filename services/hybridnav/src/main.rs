@@ -441,7 +441,7 @@ mod tests {
 
     #[test]
     fn a_hung_child_is_counted_once_until_it_is_replaced() {
-        let Ok(child) = Command::new("sleep").arg("5").spawn() else { return };
+        let child = Command::new("sleep").arg("5").spawn().expect("the test needs `sleep`");
         let long_ago = Instant::now().checked_sub(Duration::from_secs(3)).unwrap_or_else(Instant::now);
         let mut m = Managed {
             name: "prompt-builder",

@@ -10,7 +10,7 @@
 //! | QTableEnhancement | each listed entry: raise if its action is safe in its state, lower if it drives toward a close reading |
 //! | AdaptiveExploration | increase when the recent mean rewards are flat (spread < 0.02) and negative, else decrease |
 //! | LearningRateOptimization | decrease when TD errors flip sign in more than half the updates, else increase |
-//! | AdaptiveSpeed | 0.5 above density 0.6, 1.0 below 0.3, else 0.7 ([`DEFAULT_SPEEDS`]; `llm.rules_speed` changes them) |
+//! | AdaptiveSpeed | 0.5 above density 0.6, 1.0 below 0.3, else 0.7 (`hybridnav_config::DEFAULT_RULES_SPEED`; `llm.rules_speed` changes them) |
 
 use crate::allowed_actions;
 use crate::answer::{Answer, Change, Q_STEP};
@@ -23,13 +23,10 @@ fn safe_turn(t: &Trigger, preferred: Action) -> Action {
     [preferred, other].into_iter().find(|a| allowed.contains(a)).unwrap_or(Action::Stop)
 }
 
-/// The rules' AdaptiveSpeed answers at high, medium and low obstacle density.
-pub const DEFAULT_SPEEDS: [f32; 3] = [0.5, 0.7, 1.0];
-
 /// The fallback answer to `t`, decided on its [`crate::facts`], with the
-/// default speed table.
+/// default speed table ([`hybridnav_config::DEFAULT_RULES_SPEED`]).
 pub fn fallback(t: &Trigger) -> Answer {
-    fallback_with(t, DEFAULT_SPEEDS)
+    fallback_with(t, hybridnav_config::DEFAULT_RULES_SPEED)
 }
 
 /// The fallback answer to `t` with `speeds` answering AdaptiveSpeed at high,

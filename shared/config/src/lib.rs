@@ -177,6 +177,11 @@ pub struct LlmConfig {
     pub min_margin: std::collections::BTreeMap<String, f32>,
 }
 
+/// The rule-based advisor's AdaptiveSpeed answers at high, medium and low
+/// obstacle density: the default of `llm.rules_speed`, and what
+/// `hybridnav_advice::fallback` answers.
+pub const DEFAULT_RULES_SPEED: [f32; 3] = [0.5, 0.7, 1.0];
+
 /// An `llm.min_margin` at or above this means "never the model" for that
 /// situation: the rules answer at once, the model does not run.
 pub const MARGIN_NEVER: f32 = 1e6;
@@ -217,7 +222,7 @@ impl Default for LlmConfig {
                 .map(String::from)
                 .to_vec(),
             rules_delay_ms: 0,
-            rules_speed: [0.5, 0.7, 1.0],
+            rules_speed: DEFAULT_RULES_SPEED,
             choice: Choice::Score,
             min_margin: std::collections::BTreeMap::new(),
         }
