@@ -36,6 +36,14 @@
 //!   learner starts from the teacher's choices and TD learning improves on them
 //!   where its own experience says so. The learner's ε schedule starts after
 //!   the teacher's episodes, from `epsilon_start`.
+//! * The teacher can look ahead (`teacher_lookahead`): before each choice it
+//!   tries every action on copies of the world, then drives its network for
+//!   that many agent steps, and takes the best discounted return — one step
+//!   of policy iteration by rollouts, a better teacher than its network.
+//! * With `dagger`, the teacher also labels every state the learner visits
+//!   after the teacher's episodes (DAgger, Ross et al. 2011), and the
+//!   large-margin loss applies to those: the learner is taught in the states
+//!   its own mistakes lead to, which demonstrations alone never show it.
 //! * The actor uses the firmware's own [`hybridnav_firmware::Mlp`] on a blob
 //!   exported from the online network every `actor_sync` updates, so what is
 //!   trained is exactly what the MCU will run.
@@ -52,8 +60,8 @@ use hybridnav_firmware::dqn::{DQN_INPUTS, FLAG_TRAINED, Mlp, dqn_inputs, write_b
 use hybridnav_firmware::reward::step_reward;
 use hybridnav_firmware::{MotorCommand, Readings};
 use hybridnav_protocol::{Action, N_ACTIONS};
-use hybridnav_sim::World;
 use hybridnav_sim::world::episode_seed;
+use hybridnav_sim::{Outcome, World};
 use serde::Serialize;
 
 /// Why training failed.
@@ -119,6 +127,14 @@ pub struct TrainConfig {
     pub demo_weight: f32,
     /// Share of every batch drawn from the demonstrations.
     pub demo_share: f32,
+    /// Agent steps the teacher looks ahead on copies of the world before it
+    /// chooses (see [`TrainConfig::teacher`]); 0: the teacher network as is.
+    pub teacher_lookahead: usize,
+    /// After the teacher's episodes, the teacher labels every state the
+    /// learner visits (DAgger, Ross et al. 2011) and the large-margin loss
+    /// applies to those too, so the learner is taught in the states its own
+    /// mistakes lead to, not only in the teacher's.
+    pub dagger: bool,
 }
 
 impl Default for TrainConfig {
@@ -145,6 +161,8 @@ impl Default for TrainConfig {
             demo_margin: 0.8,
             demo_weight: 1.0,
             demo_share: 0.25,
+            teacher_lookahead: 0,
+            dagger: false,
         }
     }
 }
@@ -180,6 +198,8 @@ pub struct Trained {
     pub transitions: usize,
     /// Of which the teacher's demonstrations.
     pub demonstrations: usize,
+    /// Transitions of the learner the teacher labelled (DAgger).
+    pub labelled: usize,
 }
 
 struct Transition {
@@ -188,6 +208,9 @@ struct Transition {
     r: f32,
     s2: [f32; DQN_INPUTS],
     terminal: bool,
+    /// The teacher's action in `s`, where it gave one: the large-margin
+    /// loss's `a_E` (the action taken, `a`, is what TD learns from).
+    label: Option<u32>,
 }
 
 /// The online network: one weight and bias Var per layer.
@@ -250,23 +273,133 @@ impl Net {
     }
 }
 
-/// The controller's view of the readings: sanitised, a fault reusing the last good value.
-struct Eyes {
+/// The controller's view of the readings: sanitised, a fault reusing the
+/// last good value; and what it last saw.
+#[derive(Clone)]
+struct View {
     last_good: [u16; 3],
     sensors: SensorConfig,
+    /// Sanitised distances, goal bearing and goal distance of the last reading.
+    d: [u16; 3],
+    bearing: Option<f32>,
+    goal: Option<f32>,
 }
 
-impl Eyes {
-    fn see(&mut self, r: &Readings) -> ([u16; 3], Option<f32>, Option<f32>) {
+impl View {
+    /// The first look of an episode.
+    fn start(world: &mut World, sensors: SensorConfig) -> View {
+        let mut v = View { last_good: [sensors.max_range_mm; 3], sensors, d: [0; 3], bearing: None, goal: None };
+        v.see(&world.sense());
+        v
+    }
+
+    fn see(&mut self, r: &Readings) {
         for (i, x) in r.tof.iter().enumerate() {
             if let Some(v) = sanitise_reading(*x, &self.sensors) {
                 self.last_good[i] = v;
             }
         }
-        let bearing = r.goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
-        let dist = r.goal.map(|g| g.distance_m).filter(|d| d.is_finite());
-        (self.last_good, bearing, dist)
+        self.d = self.last_good;
+        self.bearing = r.goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
+        self.goal = r.goal.map(|g| g.distance_m).filter(|d| d.is_finite());
     }
+
+    /// The network's inputs after `prev`.
+    fn inputs(&self, prev: Action) -> [f32; DQN_INPUTS] {
+        dqn_inputs(self.d, self.sensors.max_range_mm, self.bearing, prev)
+    }
+}
+
+/// Drives `a` at full speed for one agent step (held over `agent_steps`
+/// 10 ms steps); returns the summed reward — the goal's or the collision's
+/// added when the episode ends in it — and the end, if it came.
+fn agent_step(
+    world: &mut World,
+    view: &mut View,
+    a: Action,
+    ccfg: &ControllerConfig,
+    agent_steps: usize,
+) -> (f32, Option<Outcome>) {
+    let mut r = 0.0f32;
+    let mut end = None;
+    for _ in 0..agent_steps {
+        let res = world.step(MotorCommand::of(a, 1.0), 0.01);
+        let goal0 = view.goal;
+        view.see(&world.sense());
+        let progress_m = match (goal0, view.goal) {
+            (Some(g0), Some(g1)) => g0 - g1,
+            _ => 0.0,
+        };
+        r += step_reward(&ccfg.reward, progress_m, view.d.iter().copied().min().unwrap_or(0));
+        if let Some(o) = res.outcome() {
+            end = Some(o);
+            break;
+        }
+    }
+    match end {
+        Some(Outcome::Success) => r += ccfg.reward.goal,
+        Some(Outcome::Collision) => r += ccfg.reward.collision,
+        _ => {}
+    }
+    (r, end)
+}
+
+/// The teacher: a firmware network, improved by rollouts when
+/// `lookahead > 0` — for each action, a copy of the world is driven one
+/// agent step with it and then `lookahead` steps by the network, and the
+/// action with the highest discounted return is chosen (ties keep the
+/// network's own choice). One step of policy iteration (Bertsekas' rollout
+/// algorithm): no worse than the network in expectation over what the copy
+/// sees, which in a dynamic world includes where the movers will be — a
+/// privileged teacher; the learner only sees the readings.
+struct Teacher<'a> {
+    mlp: Mlp<'a>,
+    lookahead: usize,
+}
+
+impl Teacher<'_> {
+    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
+        hybridnav_firmware::qlearning::argmax(&self.mlp.forward(s)).0
+    }
+
+    /// The teacher's action in `world` as `view` sees it after `prev`.
+    fn choose(&self, world: &World, view: &View, prev: Action, ctx: &StepCtx) -> Action {
+        let own = self.greedy(&view.inputs(prev));
+        if self.lookahead == 0 {
+            return own;
+        }
+        let mut best = (own, self.rollout(world, view, own, ctx));
+        for a in Action::ALL.into_iter().filter(|a| *a != own) {
+            let v = self.rollout(world, view, a, ctx);
+            if v > best.1 {
+                best = (a, v);
+            }
+        }
+        best.0
+    }
+
+    /// The discounted return of `first` and then the network, on copies.
+    fn rollout(&self, world: &World, view: &View, first: Action, ctx: &StepCtx) -> f32 {
+        let (mut w, mut v) = (world.clone(), view.clone());
+        let (mut a, mut ret, mut discount) = (first, 0.0f32, 1.0f32);
+        for _ in 0..=self.lookahead {
+            let (r, end) = agent_step(&mut w, &mut v, a, ctx.ccfg, ctx.agent_steps);
+            ret += discount * r;
+            if matches!(end, Some(Outcome::Success | Outcome::Collision)) {
+                break;
+            }
+            discount *= ctx.gamma;
+            a = self.greedy(&v.inputs(a));
+        }
+        ret
+    }
+}
+
+/// What every agent step needs to know.
+struct StepCtx<'a> {
+    ccfg: &'a ControllerConfig,
+    agent_steps: usize,
+    gamma: f32,
 }
 
 /// The teacher acts in the first `teacher_episodes` episodes (when it exists).
@@ -287,25 +420,66 @@ fn epsilon_at(cfg: &TrainConfig, episode: usize) -> f32 {
 }
 
 /// The large-margin loss on demonstrations, `max_a [Q(s,a) + m·(a ≠ a_E)] − Q(s,a_E)`.
-fn margin_loss(q: &Tensor, a_e: &Tensor, margin: f32, dev: &Device) -> Result<Tensor, TrainError> {
-    let n = q.dim(0)?;
-    let idx = a_e.flatten_all()?.to_vec1::<u32>()?;
+/// `a_e` holds one demonstrated action per row of `q`.
+fn margin_loss(q: &Tensor, a_e: &[u32], margin: f32, dev: &Device) -> Result<Tensor, TrainError> {
+    let n = a_e.len();
     let m: Vec<f32> =
-        idx.iter().flat_map(|a| (0..N_ACTIONS as u32).map(move |k| if k == *a { 0.0 } else { margin })).collect();
+        a_e.iter().flat_map(|a| (0..N_ACTIONS as u32).map(move |k| if k == *a { 0.0 } else { margin })).collect();
     let m = Tensor::from_vec(m, (n, N_ACTIONS), dev)?;
     let best = (q + m)?.max(D::Minus1)?;
-    let taken = q.gather(a_e, 1)?.squeeze(1)?;
+    let taken = q.gather(&Tensor::from_vec(a_e.to_vec(), (n, 1), dev)?, 1)?.squeeze(1)?;
     Ok((best - taken)?.mean_all()?)
 }
 
-/// One double-DQN update on a sampled batch (`batch[..demos]` are
-/// demonstrations, which add the large-margin loss); returns the loss.
+/// The network being trained, its target copy, its optimiser and the blob the
+/// actor runs.
+struct Learner {
+    net: Net,
+    target: Vec<(Tensor, Tensor)>,
+    opt: AdamW,
+    widths: Vec<usize>,
+    actor_blob: Vec<u8>,
+    updates: usize,
+}
+
+impl Learner {
+    fn new(cfg: &TrainConfig, rng: &mut oorandom::Rand32, dev: &Device) -> Result<Learner, TrainError> {
+        let widths: Vec<usize> =
+            std::iter::once(DQN_INPUTS).chain(cfg.hidden.iter().copied()).chain([N_ACTIONS]).collect();
+        let net = Net::new(&widths, rng, dev)?;
+        let target = net.snapshot()?;
+        let opt = AdamW::new(net.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
+        let actor_blob = net.blob(&widths, &cfg.name)?;
+        Ok(Learner { net, target, opt, widths, actor_blob, updates: 0 })
+    }
+
+    /// The actor's greedy action on `s`.
+    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Result<Action, TrainError> {
+        let mlp = Mlp::from_blob(&self.actor_blob).map_err(|_| TrainError::Shape(self.widths.clone()))?;
+        Ok(hybridnav_firmware::qlearning::argmax(&mlp.forward(s)).0)
+    }
+
+    /// One update on `batch`; copies the target and the actor when due.
+    fn learn(&mut self, batch: &[&Transition], cfg: &TrainConfig, dev: &Device) -> Result<(), TrainError> {
+        update(&self.net, &self.target, &mut self.opt, batch, cfg, dev)?;
+        self.updates += 1;
+        if self.updates.is_multiple_of(cfg.target_every.max(1)) {
+            self.target = self.net.snapshot()?;
+        }
+        if self.updates.is_multiple_of(cfg.actor_sync.max(1)) {
+            self.actor_blob = self.net.blob(&self.widths, &cfg.name)?;
+        }
+        Ok(())
+    }
+}
+
+/// One double-DQN update on a sampled batch (the rows with a teacher's label
+/// add the large-margin loss); returns the loss.
 fn update(
     net: &Net,
     target: &[(Tensor, Tensor)],
     opt: &mut AdamW,
     batch: &[&Transition],
-    demos: usize,
     cfg: &TrainConfig,
     dev: &Device,
 ) -> Result<f32, TrainError> {
@@ -328,12 +502,41 @@ fn update(
     let d = (q - y)?.abs()?;
     let m = d.clamp(0f32, 1f32)?;
     let mut loss = ((m.sqr()? * 0.5)? + (d - m)?)?.mean_all()?;
-    if demos > 0 && cfg.demo_weight > 0.0 {
-        let je = margin_loss(&q_all.narrow(0, 0, demos)?, &a.narrow(0, 0, demos)?, cfg.demo_margin, dev)?;
+    let (rows, labels): (Vec<u32>, Vec<u32>) =
+        batch.iter().enumerate().filter_map(|(i, t)| t.label.map(|l| (i as u32, l))).unzip();
+    if !rows.is_empty() && cfg.demo_weight > 0.0 {
+        let q_l = q_all.index_select(&Tensor::from_vec(rows.clone(), rows.len(), dev)?, 0)?;
+        let je = margin_loss(&q_l, &labels, cfg.demo_margin, dev)?;
         loss = (loss + je.affine(f64::from(cfg.demo_weight), 0.0)?)?;
     }
     opt.backward_step(&loss)?;
     Ok(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+}
+
+/// Where transitions are kept: the replay ring and the demonstrations (never
+/// overwritten).
+struct Memory {
+    replay: Vec<Transition>,
+    next_slot: usize,
+    demos: Vec<Transition>,
+    capacity: usize,
+}
+
+impl Memory {
+    fn keep(&mut self, t: Transition, demonstration: bool) {
+        if demonstration {
+            self.demos.push(t);
+        } else if self.replay.len() < self.capacity {
+            self.replay.push(t);
+        } else {
+            self.replay[self.next_slot] = t;
+            self.next_slot = (self.next_slot + 1) % self.capacity;
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.replay.len() + self.demos.len()
+    }
 }
 
 /// Trains a network in `worlds` (cycled episode by episode); `progress` is
@@ -347,103 +550,71 @@ pub fn train(
         return Err(TrainError::NoWorld);
     }
     let dev = Device::Cpu;
-    let widths: Vec<usize> = std::iter::once(DQN_INPUTS).chain(cfg.hidden.iter().copied()).chain([N_ACTIONS]).collect();
     let mut rng = oorandom::Rand32::new(cfg.seed);
-    let net = Net::new(&widths, &mut rng, &dev)?;
-    let mut target = net.snapshot()?;
-    let mut opt = AdamW::new(net.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
-    let mut actor_blob = net.blob(&widths, &cfg.name)?;
+    let mut learner = Learner::new(cfg, &mut rng, &dev)?;
+    let teacher = match &cfg.teacher {
+        Some(b) => Some(Teacher {
+            mlp: Mlp::from_blob(b).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?,
+            lookahead: cfg.teacher_lookahead,
+        }),
+        None => None,
+    };
     let ccfg = ControllerConfig::default();
-    let agent_steps = usize::from(ccfg.learning.agent_period_steps.max(1));
-    let mut replay: Vec<Transition> = Vec::with_capacity(cfg.replay.min(1 << 20));
-    let mut demos: Vec<Transition> = Vec::new();
-    let mut next_slot = 0usize;
-    let mut updates = 0usize;
-    let mut transitions = 0usize;
+    let ctx =
+        StepCtx { ccfg: &ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps.max(1)), gamma: cfg.gamma };
+    let mut mem = Memory {
+        replay: Vec::with_capacity(cfg.replay.min(1 << 20)),
+        next_slot: 0,
+        demos: Vec::new(),
+        capacity: cfg.replay,
+    };
+    let (mut transitions, mut labelled) = (0usize, 0usize);
     let mut logs = Vec::with_capacity(cfg.episodes);
     for ep in 0..cfg.episodes {
         let wi = ep % worlds.len();
         let world = &mut worlds[wi];
         world.reset(episode_seed(cfg.seed, ep as u64));
         let epsilon = epsilon_at(cfg, ep);
-        let mut eyes = Eyes { last_good: [ccfg.sensors.max_range_mm; 3], sensors: ccfg.sensors };
-        let (mut d, mut bearing, mut goal) = eyes.see(&world.sense());
+        let teaching = teacher.as_ref().filter(|_| teacher_acts(cfg, ep));
+        // DAgger: the teacher labels the states the learner visits.
+        let labelling = teacher.as_ref().filter(|_| teaching.is_none() && cfg.dagger);
+        let mut view = View::start(world, ccfg.sensors);
         let mut prev = Action::Stop;
-        let mut ret = 0.0f32;
-        let mut steps = 0usize;
+        let (mut ret, mut steps) = (0.0f32, 0usize);
         let timeout_steps = (cfg.timeout_s * 10.0) as usize;
         let outcome = loop {
-            let s = dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, prev);
-            let teacher = teacher_acts(cfg, ep);
-            let actor = match &cfg.teacher {
-                Some(t) if teacher => t.as_slice(),
-                _ => actor_blob.as_slice(),
-            };
+            let s = view.inputs(prev);
             let explore = rng.rand_float() < epsilon;
             let a = if explore {
                 Action::ALL[rng.rand_range(0..N_ACTIONS as u32) as usize]
+            } else if let Some(t) = teaching {
+                t.choose(world, &view, prev, &ctx)
             } else {
-                let mlp = Mlp::from_blob(actor).map_err(|_| TrainError::Shape(widths.clone()))?;
-                hybridnav_firmware::qlearning::argmax(&mlp.forward(&s)).0
+                learner.greedy(&s)?
             };
-            let mut r = 0.0f32;
-            let mut end = None;
-            for _ in 0..agent_steps {
-                let res = world.step(MotorCommand::of(a, 1.0), 0.01);
-                let (nd, nb, ng) = eyes.see(&world.sense());
-                let progress_m = match (goal, ng) {
-                    (Some(g0), Some(g1)) => g0 - g1,
-                    _ => 0.0,
-                };
-                r += step_reward(&ccfg.reward, progress_m, nd.iter().copied().min().unwrap_or(0));
-                (d, bearing, goal) = (nd, nb, ng);
-                if let Some(o) = res.outcome() {
-                    end = Some(o);
-                    break;
-                }
-            }
+            let label = match (teaching, labelling) {
+                (Some(_), _) => (!explore).then_some(a.index() as u32),
+                (None, Some(t)) => Some(t.choose(world, &view, prev, &ctx).index() as u32),
+                (None, None) => None,
+            };
+            let (r, end) = agent_step(world, &mut view, a, ctx.ccfg, ctx.agent_steps);
             steps += 1;
             let (terminal, name) = match end {
-                Some(hybridnav_sim::Outcome::Success) => {
-                    r += ccfg.reward.goal;
-                    (true, Some("success"))
-                }
-                Some(hybridnav_sim::Outcome::Collision) => {
-                    r += ccfg.reward.collision;
-                    (true, Some("collision"))
-                }
-                Some(hybridnav_sim::Outcome::Timeout) => (false, Some("timeout")),
+                Some(Outcome::Success) => (true, Some("success")),
+                Some(Outcome::Collision) => (true, Some("collision")),
+                Some(Outcome::Timeout) => (false, Some("timeout")),
                 None if steps >= timeout_steps => (false, Some("timeout")),
                 None => (false, None),
             };
             ret += r;
-            let t = Transition {
-                s,
-                a: a.index() as u32,
-                r,
-                s2: dqn_inputs(d, ccfg.sensors.max_range_mm, bearing, a),
-                terminal,
-            };
-            if teacher && !explore {
-                demos.push(t);
-            } else if replay.len() < cfg.replay {
-                replay.push(t);
-            } else {
-                replay[next_slot] = t;
-                next_slot = (next_slot + 1) % cfg.replay;
-            }
+            let t = Transition { s, a: a.index() as u32, r, s2: view.inputs(a), terminal, label };
+            mem.keep(t, teaching.is_some() && !explore);
             transitions += 1;
+            labelled += usize::from(labelling.is_some());
             prev = a;
-            if replay.len() + demos.len() >= cfg.warmup.max(cfg.batch) {
-                let batch = sample_batch(&replay, &demos, cfg, &mut rng);
-                update(&net, &target, &mut opt, &batch.0, batch.1, cfg, &dev)?;
-                updates += 1;
-                if updates.is_multiple_of(cfg.target_every.max(1)) {
-                    target = net.snapshot()?;
-                }
-                if updates.is_multiple_of(cfg.actor_sync.max(1)) {
-                    actor_blob = net.blob(&widths, &cfg.name)?;
-                }
+            if mem.len() >= cfg.warmup.max(cfg.batch) {
+                let batch = sample_batch(&mem.replay, &mem.demos, cfg, &mut rng);
+                learner.learn(&batch, cfg, &dev)?;
             }
             if let Some(n) = name {
                 break n;
@@ -454,24 +625,24 @@ pub fn train(
         logs.push(log);
     }
     Ok(Trained {
-        blob: net.blob(&widths, &cfg.name)?,
+        blob: learner.net.blob(&learner.widths, &cfg.name)?,
         episodes: logs,
-        updates,
+        updates: learner.updates,
         transitions,
-        demonstrations: demos.len(),
+        demonstrations: mem.demos.len(),
+        labelled,
     })
 }
 
 /// A batch of `cfg.batch` uniform samples: first `demo_share` of it from the
 /// demonstrations (when there are any), the rest from the replay buffer (or
-/// all from the demonstrations while the buffer is empty). Returns the batch
-/// and how many of its first entries are demonstrations.
+/// all from the demonstrations while the buffer is empty).
 fn sample_batch<'a>(
     replay: &'a [Transition],
     demos: &'a [Transition],
     cfg: &TrainConfig,
     rng: &mut oorandom::Rand32,
-) -> (Vec<&'a Transition>, usize) {
+) -> Vec<&'a Transition> {
     let n_demo = if demos.is_empty() {
         0
     } else if replay.is_empty() {
@@ -486,7 +657,7 @@ fn sample_batch<'a>(
     for _ in n_demo..cfg.batch {
         out.push(&replay[rng.rand_range(0..replay.len() as u32) as usize]);
     }
-    (out, n_demo)
+    out
 }
 
 #[cfg(test)]
@@ -537,45 +708,94 @@ mod tests {
     fn the_margin_loss_is_zero_only_when_the_demonstrated_action_leads_by_the_margin() {
         let dev = Device::Cpu;
         let q = Tensor::from_vec(vec![1f32, 2.0, 0.0, 0.0, 3.0, 1.0, 0.0, 0.0], (2, 4), &dev).unwrap();
-        let per = |a: u32| {
-            let a = Tensor::from_vec(vec![a, 0], (2, 1), &dev).unwrap();
-            margin_loss(&q, &a, 0.8, &dev).unwrap().to_scalar::<f32>().unwrap()
-        };
+        let per = |a: u32| margin_loss(&q, &[a, 0], 0.8, &dev).unwrap().to_scalar::<f32>().unwrap();
         // Row 0 demonstrated forward: max(1, 2.8, 0.8, 0.8) − 1 = 1.8; row 1 leads by 2: 0.
         assert!((per(0) - 0.9).abs() < 1e-6, "{}", per(0));
         // Row 0 demonstrated left (2 leads 1 by 1 ≥ 0.8): 0.
         assert!(per(1).abs() < 1e-6, "{}", per(1));
     }
 
-    #[test]
-    fn demonstrations_teach_the_teachers_choice_even_where_it_is_not_the_best() {
-        // A teacher that always turns left, in a room whose goal is straight ahead.
+    /// A 9-4 network that always chooses `a`.
+    fn always(a: Action) -> Vec<u8> {
         let mut params = vec![0f32; 9 * 4 + 4];
-        params[9 * 4 + Action::Left.index()] = 1.0;
+        params[9 * 4 + a.index()] = 1.0;
         let mut buf = [0u8; 512];
-        let n = write_blob("left", &[9, 4], &params, 0, &mut buf).unwrap();
+        let n = write_blob("always", &[9, 4], &params, 0, &mut buf).unwrap();
+        buf[..n].to_vec()
+    }
+
+    /// How many of nine states like the room's the network chooses `a` in.
+    fn chooses(blob: &[u8], a: Action) -> usize {
+        let mlp = Mlp::from_blob(blob).unwrap();
+        [(1400, 1900, 1900), (1000, 1500, 1800), (1900, 1900, 1900)]
+            .into_iter()
+            .flat_map(|(f, l, r)| [-1.0f32, 0.0, 1.0].map(move |b| (f, l, r, b)))
+            .filter(|(f, l, r, b)| {
+                let x = dqn_inputs([*f, *l, *r], 2000, Some(*b), a);
+                hybridnav_firmware::qlearning::argmax(&mlp.forward(&x)).0 == a
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_rollout_teacher_refuses_the_collision_its_network_drives_into() {
+        // Facing the east wall 0.15 m away, the goal behind: "always forward" hits it.
+        let mut world =
+            World::new(room().map().clone(), Pose::new(1.7, 1.0, 0.0), Point::new(0.4, 1.0), Scenario::Static, 1)
+                .unwrap();
+        let blob = always(Action::Forward);
+        let ccfg = ControllerConfig::default();
+        let ctx = StepCtx { ccfg: &ccfg, agent_steps: 10, gamma: 0.9 };
+        let view = View::start(&mut world, ccfg.sensors);
+        let plain = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 0 };
+        assert_eq!(plain.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
+        // Driven by the network alone, the copy collides within the lookahead.
+        let (mut copy, mut v) = (world.clone(), view.clone());
+        let end = (0..=10).find_map(|_| agent_step(&mut copy, &mut v, Action::Forward, &ccfg, 10).1);
+        assert_eq!(end, Some(Outcome::Collision));
+        let rollout = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 10 };
+        assert_ne!(rollout.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
+    }
+
+    #[test]
+    fn dagger_labels_teach_in_the_learners_own_states() {
+        // The teacher never drives; it only labels what the learner does.
         let cfg = TrainConfig {
             episodes: 20,
             hidden: vec![8],
             warmup: 64,
             timeout_s: 5.0,
-            teacher: Some(buf[..n].to_vec()),
+            teacher: Some(always(Action::Left)),
+            teacher_episodes: 0,
+            dagger: true,
+            ..TrainConfig::default()
+        };
+        let t = train(&mut [room()], &cfg, |_| {}).unwrap();
+        assert_eq!(t.demonstrations, 0);
+        assert_eq!(t.labelled, t.transitions);
+        assert!(chooses(&t.blob, Action::Left) >= 8, "{} of 9", chooses(&t.blob, Action::Left));
+        // The labels decide: taught right, the same run turns right.
+        let right = train(&mut [room()], &TrainConfig { teacher: Some(always(Action::Right)), ..cfg }, |_| {}).unwrap();
+        assert!(chooses(&right.blob, Action::Right) >= 8, "{} of 9", chooses(&right.blob, Action::Right));
+    }
+
+    #[test]
+    fn demonstrations_teach_the_teachers_choice_even_where_it_is_not_the_best() {
+        // A teacher that always turns left, in a room whose goal is straight ahead.
+        let cfg = TrainConfig {
+            episodes: 20,
+            hidden: vec![8],
+            warmup: 64,
+            timeout_s: 5.0,
+            teacher: Some(always(Action::Left)),
             teacher_episodes: 20,
             teacher_epsilon: 0.0,
             ..TrainConfig::default()
         };
         let t = train(&mut [room()], &cfg, |_| {}).unwrap();
         assert!(t.demonstrations > 500, "{}", t.demonstrations);
-        let mlp = Mlp::from_blob(&t.blob).unwrap();
         // On states like the ones it was shown, the learner turns left as taught.
-        let left = [(1400, 1900, 1900), (1000, 1500, 1800), (1900, 1900, 1900)]
-            .into_iter()
-            .flat_map(|(f, l, r)| [-1.0f32, 0.0, 1.0].map(move |b| (f, l, r, b)))
-            .filter(|(f, l, r, b)| {
-                let x = dqn_inputs([*f, *l, *r], 2000, Some(*b), Action::Left);
-                hybridnav_firmware::qlearning::argmax(&mlp.forward(&x)).0 == Action::Left
-            })
-            .count();
+        let left = chooses(&t.blob, Action::Left);
         assert!(left >= 8, "{left} of 9");
     }
 }

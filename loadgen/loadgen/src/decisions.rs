@@ -234,6 +234,8 @@ pub struct Decisions {
     advice: HashMap<u32, (AdviceSource, String)>,
     rules: LabelRules,
     episode: usize,
+    /// The rules' speed table (`llm.rules_speed`); `None` is the default.
+    rules_speed: Option<[f32; 3]>,
 }
 
 fn source_name(s: AdviceSource) -> &'static str {
@@ -241,6 +243,12 @@ fn source_name(s: AdviceSource) -> &'static str {
 }
 
 impl Decisions {
+    /// Records the rules' answer with this speed table (`llm.rules_speed` of
+    /// the services measured) instead of the default one.
+    pub fn set_rules_speed(&mut self, speeds: [f32; 3]) {
+        self.rules_speed = Some(speeds);
+    }
+
     /// Sets the episode the next triggers belong to.
     pub fn set_episode(&mut self, episode: usize) {
         self.episode = episode;
@@ -264,7 +272,10 @@ impl Decisions {
             good: None,
             score: None,
             end: None,
-            rules_advice: Some(crate::oracle::rules_advice(t)),
+            rules_advice: Some(crate::oracle::rules_advice(
+                t,
+                self.rules_speed.unwrap_or(hybridnav_config::DEFAULT_RULES_SPEED),
+            )),
             model_advice: None,
             oracle: None,
             model_margin: None,

@@ -160,9 +160,10 @@ pub fn label_trigger(
     })
 }
 
-/// The advice the rule-based advisor gives to `t`, as [`describe`] writes it.
-pub fn rules_advice(t: &Trigger) -> String {
-    let a: Answer = hybridnav_advice::fallback(t);
+/// The advice the rule-based advisor gives to `t` with the speed table
+/// `speeds` (`llm.rules_speed`), as [`describe`] writes it.
+pub fn rules_advice(t: &Trigger, speeds: [f32; 3]) -> String {
+    let a: Answer = hybridnav_advice::fallback_with(t, speeds);
     describe(&to_advice(t, &a, 1, 0, AdviceSource::Fallback))
 }
 

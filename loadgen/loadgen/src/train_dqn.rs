@@ -52,6 +52,15 @@ pub struct TrainDqnArgs {
     /// Weight of the large-margin loss on the teacher's demonstrations; 0: plain TD on them.
     #[arg(long, default_value_t = 1.0)]
     demo_weight: f32,
+    /// Agent steps (100 ms each) the teacher looks ahead on copies of the
+    /// world, trying each action before it chooses (a rollout teacher, no
+    /// worse than the hand-set network); 0: the network as is.
+    #[arg(long, default_value_t = 0)]
+    teacher_lookahead: usize,
+    /// After the teacher's episodes, the teacher labels every state the
+    /// learner visits (DAgger) and the large-margin loss teaches those too.
+    #[arg(long)]
+    dagger: bool,
     /// The learner's initial ε (after the teacher's episodes).
     #[arg(long, default_value_t = 0.3)]
     epsilon_start: f32,
@@ -94,6 +103,8 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         teacher_epsilon: a.teacher_epsilon,
         demo_weight: a.demo_weight,
         epsilon_start: a.epsilon_start,
+        teacher_lookahead: a.teacher_lookahead,
+        dagger: a.dagger,
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
@@ -127,7 +138,7 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         &stem.with_extension("json"),
         &serde_json::json!({
             "config": cfg, "maps": a.maps, "wall_time_s": wall_s, "updates": trained.updates,
-            "transitions": trained.transitions, "demonstrations": trained.demonstrations, "blob_bytes": trained.blob.len(),
+            "transitions": trained.transitions, "demonstrations": trained.demonstrations, "labelled": trained.labelled, "blob_bytes": trained.blob.len(),
             "blocks": blocks, "episodes": trained.episodes,
         }),
     )?;

@@ -442,6 +442,10 @@ impl Engine for LlamaEngine {
             idx = 0;
         }
         self.cost.generation(&rp, generated);
+        // The deadline is checked before each decode; the last token's sampling
+        // may still cross it. A late answer is no answer: the caller's fallback
+        // already stands in for it.
+        Self::check(deadline, started)?;
         Ok(Generation {
             text: String::from_utf8_lossy(&text).into_owned(),
             prompt_tokens: n_prefix + tail_tokens.len(),
