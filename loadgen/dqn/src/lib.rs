@@ -37,9 +37,11 @@
 //!   where its own experience says so. The learner's ε schedule starts after
 //!   the teacher's episodes, from `epsilon_start`.
 //! * The teacher can look ahead (`teacher_lookahead`): before each choice it
-//!   tries every action on copies of the world, then drives its network for
-//!   that many agent steps, and takes the best discounted return — one step
-//!   of policy iteration by rollouts, a better teacher than its network.
+//!   tries its own action on a copy of the world, then drives its network
+//!   for that many agent steps; where that crashes, it tries the other
+//!   actions the same way and takes the best discounted return — a rollout
+//!   correction of its network where a collision is coming, the network's
+//!   own choice everywhere else.
 //! * With `dagger`, the teacher also labels every state the learner visits
 //!   after the teacher's episodes (DAgger, Ross et al. 2011), and the
 //!   large-margin loss applies to those: the learner is taught in the states
@@ -344,14 +346,18 @@ fn agent_step(
     (r, end)
 }
 
-/// The teacher: a firmware network, improved by rollouts when
-/// `lookahead > 0` — for each action, a copy of the world is driven one
-/// agent step with it and then `lookahead` steps by the network, and the
-/// action with the highest discounted return is chosen (ties keep the
-/// network's own choice). One step of policy iteration (Bertsekas' rollout
-/// algorithm): no worse than the network in expectation over what the copy
-/// sees, which in a dynamic world includes where the movers will be — a
-/// privileged teacher; the learner only sees the readings.
+/// The teacher: a firmware network, corrected by rollouts when
+/// `lookahead > 0`: its own action is tried on a copy of the world (then the
+/// network drives for `lookahead` agent steps), and only if that ends in a
+/// collision are the other actions tried the same way, the one with the
+/// highest discounted return taken. A privileged teacher (in a dynamic world
+/// the copy knows where the movers will be), but one that keeps the
+/// network's choice wherever it is safe: what the learner is taught stays a
+/// function of what it sees except where a crash is coming — an earlier
+/// version that took the best return everywhere taught hesitation (stops and
+/// turns that avoid near-miss penalties), which the learner could not tell
+/// apart from the network's choices and learned as timeouts
+/// (docs/experiment.md, *The trained DQN*).
 struct Teacher<'a> {
     mlp: Mlp<'a>,
     lookahead: usize,
@@ -368,9 +374,13 @@ impl Teacher<'_> {
         if self.lookahead == 0 {
             return own;
         }
-        let mut best = (own, self.rollout(world, view, own, ctx));
+        let (ret, end) = self.rollout(world, view, own, ctx);
+        if end != Some(Outcome::Collision) {
+            return own;
+        }
+        let mut best = (own, ret);
         for a in Action::ALL.into_iter().filter(|a| *a != own) {
-            let v = self.rollout(world, view, a, ctx);
+            let (v, _) = self.rollout(world, view, a, ctx);
             if v > best.1 {
                 best = (a, v);
             }
@@ -378,20 +388,21 @@ impl Teacher<'_> {
         best.0
     }
 
-    /// The discounted return of `first` and then the network, on copies.
-    fn rollout(&self, world: &World, view: &View, first: Action, ctx: &StepCtx) -> f32 {
+    /// The discounted return of `first` and then the network, on copies, and
+    /// how the copy's episode ended within the lookahead (if it did).
+    fn rollout(&self, world: &World, view: &View, first: Action, ctx: &StepCtx) -> (f32, Option<Outcome>) {
         let (mut w, mut v) = (world.clone(), view.clone());
         let (mut a, mut ret, mut discount) = (first, 0.0f32, 1.0f32);
         for _ in 0..=self.lookahead {
             let (r, end) = agent_step(&mut w, &mut v, a, ctx.ccfg, ctx.agent_steps);
             ret += discount * r;
             if matches!(end, Some(Outcome::Success | Outcome::Collision)) {
-                break;
+                return (ret, end);
             }
             discount *= ctx.gamma;
             a = self.greedy(&v.inputs(a));
         }
-        ret
+        (ret, None)
     }
 }
 

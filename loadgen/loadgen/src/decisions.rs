@@ -388,6 +388,23 @@ mod tests {
     }
 
     #[test]
+    fn the_rules_column_uses_the_configured_speed_table() {
+        let t =
+            samples::all(Policy::QLearning).into_iter().find(|t| t.situation() == Situation::AdaptiveSpeed).unwrap();
+        let recorded = |speeds: Option<[f32; 3]>| {
+            let mut d = Decisions::default();
+            if let Some(s) = speeds {
+                d.set_rules_speed(s);
+            }
+            d.trigger(&t, 0);
+            d.records()[0].rules_advice.clone().unwrap()
+        };
+        let default = recorded(None);
+        assert_eq!(default, recorded(Some(hybridnav_config::DEFAULT_RULES_SPEED)));
+        assert_ne!(default, recorded(Some([0.2, 0.3, 0.4])), "{default}");
+    }
+
+    #[test]
     fn overrides_and_agreements_are_told_apart_and_labelled() {
         let mut t = samples::all(Policy::QLearning).remove(0);
         let mut d = Decisions::default();

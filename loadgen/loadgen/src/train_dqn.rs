@@ -52,9 +52,9 @@ pub struct TrainDqnArgs {
     /// Weight of the large-margin loss on the teacher's demonstrations; 0: plain TD on them.
     #[arg(long, default_value_t = 1.0)]
     demo_weight: f32,
-    /// Agent steps (100 ms each) the teacher looks ahead on copies of the
-    /// world, trying each action before it chooses (a rollout teacher, no
-    /// worse than the hand-set network); 0: the network as is.
+    /// Agent steps (100 ms each) the teacher looks ahead on a copy of the
+    /// world: where its own action then crashes, it tries the others and
+    /// takes the best (a rollout correction); 0: the network as is.
     #[arg(long, default_value_t = 0)]
     teacher_lookahead: usize,
     /// After the teacher's episodes, the teacher labels every state the
