@@ -1,18 +1,26 @@
 #!/usr/bin/env bash
 # Runs every command the README shows, from a clean clone of this checkout's
 # HEAD, the slow ones in their quick form, and fails if any fails or leaves an
-# untracked file in the tree. Builds reuse this checkout's target/ (the sources
-# are the clone's); set FULL=1 to run `make test` and `make bench` whole.
+# untracked file in the tree. The clone always sits at the same path and
+# builds into a target directory of its own beside it, kept between runs (so
+# only the first run builds the dependencies cold). It must not share this
+# checkout's target/: cargo records sources relative to the workspace, so it
+# would take the clone's test binaries as up to date here, with the clone's
+# path baked into them by env!("CARGO_MANIFEST_DIR") — they then fail once the
+# clone is gone. Set FULL=1 to run `make test` and `make bench` whole;
+# READMECHECK_DIR moves the clone and its target (default
+# ${TMPDIR:-/tmp}/hybridnav-readme-check).
 #
 #   scripts/check-readme-commands.sh            # quick forms (see below)
 #   FULL=1 scripts/check-readme-commands.sh     # everything in full
 set -euo pipefail
 src=$(git -C "$(dirname "$0")/.." rev-parse --show-toplevel)
-work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+work="${READMECHECK_DIR:-${TMPDIR:-/tmp}/hybridnav-readme-check}"
+rm -rf "$work/hybridnav"
+mkdir -p "$work"
 git clone -q "$src" "$work/hybridnav"
 cd "$work/hybridnav"
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$src/target}"
+export CARGO_TARGET_DIR="$work/target"
 [ -d "$src/models" ] && cp -r "$src/models" models    # the model is git-ignored; fetch-model.sh checks its hash
 times=()
 step() {
