@@ -279,10 +279,10 @@ impl Net {
 /// last good value; and what it last saw.
 #[derive(Clone)]
 struct View {
+    /// The sanitised distances (each the last good value of its sensor).
     last_good: [u16; 3],
     sensors: SensorConfig,
-    /// Sanitised distances, goal bearing and goal distance of the last reading.
-    d: [u16; 3],
+    /// Goal bearing and goal distance of the last reading.
     bearing: Option<f32>,
     goal: Option<f32>,
 }
@@ -290,7 +290,7 @@ struct View {
 impl View {
     /// The first look of an episode.
     fn start(world: &mut World, sensors: SensorConfig) -> View {
-        let mut v = View { last_good: [sensors.max_range_mm; 3], sensors, d: [0; 3], bearing: None, goal: None };
+        let mut v = View { last_good: [sensors.max_range_mm; 3], sensors, bearing: None, goal: None };
         v.see(&world.sense());
         v
     }
@@ -301,30 +301,24 @@ impl View {
                 self.last_good[i] = v;
             }
         }
-        self.d = self.last_good;
         self.bearing = r.goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
         self.goal = r.goal.map(|g| g.distance_m).filter(|d| d.is_finite());
     }
 
     /// The network's inputs after `prev`.
     fn inputs(&self, prev: Action) -> [f32; DQN_INPUTS] {
-        dqn_inputs(self.d, self.sensors.max_range_mm, self.bearing, prev)
+        dqn_inputs(self.last_good, self.sensors.max_range_mm, self.bearing, prev)
     }
 }
 
-/// Drives `a` at full speed for one agent step (held over `agent_steps`
+/// Drives `a` at full speed for one agent step (held over `ctx.agent_steps`
 /// 10 ms steps); returns the summed reward — the goal's or the collision's
 /// added when the episode ends in it — and the end, if it came.
-fn agent_step(
-    world: &mut World,
-    view: &mut View,
-    a: Action,
-    ccfg: &ControllerConfig,
-    agent_steps: usize,
-) -> (f32, Option<Outcome>) {
+fn agent_step(world: &mut World, view: &mut View, a: Action, ctx: &StepCtx) -> (f32, Option<Outcome>) {
+    let ccfg = ctx.ccfg;
     let mut r = 0.0f32;
     let mut end = None;
-    for _ in 0..agent_steps {
+    for _ in 0..ctx.agent_steps {
         let res = world.step(MotorCommand::of(a, 1.0), 0.01);
         let goal0 = view.goal;
         view.see(&world.sense());
@@ -332,7 +326,7 @@ fn agent_step(
             (Some(g0), Some(g1)) => g0 - g1,
             _ => 0.0,
         };
-        r += step_reward(&ccfg.reward, progress_m, view.d.iter().copied().min().unwrap_or(0));
+        r += step_reward(&ccfg.reward, progress_m, view.last_good.iter().copied().min().unwrap_or(0));
         if let Some(o) = res.outcome() {
             end = Some(o);
             break;
@@ -394,7 +388,7 @@ impl Teacher<'_> {
         let (mut w, mut v) = (world.clone(), view.clone());
         let (mut a, mut ret, mut discount) = (first, 0.0f32, 1.0f32);
         for _ in 0..=self.lookahead {
-            let (r, end) = agent_step(&mut w, &mut v, a, ctx.ccfg, ctx.agent_steps);
+            let (r, end) = agent_step(&mut w, &mut v, a, ctx);
             ret += discount * r;
             if matches!(end, Some(Outcome::Success | Outcome::Collision)) {
                 return (ret, end);
@@ -516,7 +510,8 @@ fn update(
     let (rows, labels): (Vec<u32>, Vec<u32>) =
         batch.iter().enumerate().filter_map(|(i, t)| t.label.map(|l| (i as u32, l))).unzip();
     if !rows.is_empty() && cfg.demo_weight > 0.0 {
-        let q_l = q_all.index_select(&Tensor::from_vec(rows.clone(), rows.len(), dev)?, 0)?;
+        let n_l = rows.len();
+        let q_l = q_all.index_select(&Tensor::from_vec(rows, n_l, dev)?, 0)?;
         let je = margin_loss(&q_l, &labels, cfg.demo_margin, dev)?;
         loss = (loss + je.affine(f64::from(cfg.demo_weight), 0.0)?)?;
     }
@@ -608,7 +603,7 @@ pub fn train(
                 (None, Some(t)) => Some(t.choose(world, &view, prev, &ctx).index() as u32),
                 (None, None) => None,
             };
-            let (r, end) = agent_step(world, &mut view, a, ctx.ccfg, ctx.agent_steps);
+            let (r, end) = agent_step(world, &mut view, a, &ctx);
             steps += 1;
             let (terminal, name) = match end {
                 Some(Outcome::Success) => (true, Some("success")),
@@ -762,47 +757,43 @@ mod tests {
         assert_eq!(plain.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
         // Driven by the network alone, the copy collides within the lookahead.
         let (mut copy, mut v) = (world.clone(), view.clone());
-        let end = (0..=10).find_map(|_| agent_step(&mut copy, &mut v, Action::Forward, &ccfg, 10).1);
+        let end = (0..=10).find_map(|_| agent_step(&mut copy, &mut v, Action::Forward, &ctx).1);
         assert_eq!(end, Some(Outcome::Collision));
         let rollout = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 10 };
         assert_ne!(rollout.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
     }
 
-    #[test]
-    fn dagger_labels_teach_in_the_learners_own_states() {
-        // The teacher never drives; it only labels what the learner does.
-        let cfg = TrainConfig {
+    /// A short run in the room with a teacher that always chooses `a`.
+    fn taught(a: Action) -> TrainConfig {
+        TrainConfig {
             episodes: 20,
             hidden: vec![8],
             warmup: 64,
             timeout_s: 5.0,
-            teacher: Some(always(Action::Left)),
-            teacher_episodes: 0,
-            dagger: true,
+            teacher: Some(always(a)),
             ..TrainConfig::default()
-        };
+        }
+    }
+
+    #[test]
+    fn dagger_labels_teach_in_the_learners_own_states() {
+        // The teacher never drives; it only labels what the learner does.
+        let cfg = TrainConfig { teacher_episodes: 0, dagger: true, ..taught(Action::Left) };
         let t = train(&mut [room()], &cfg, |_| {}).unwrap();
         assert_eq!(t.demonstrations, 0);
         assert_eq!(t.labelled, t.transitions);
         assert!(chooses(&t.blob, Action::Left) >= 8, "{} of 9", chooses(&t.blob, Action::Left));
         // The labels decide: taught right, the same run turns right.
-        let right = train(&mut [room()], &TrainConfig { teacher: Some(always(Action::Right)), ..cfg }, |_| {}).unwrap();
+        let right =
+            train(&mut [room()], &TrainConfig { teacher_episodes: 0, dagger: true, ..taught(Action::Right) }, |_| {})
+                .unwrap();
         assert!(chooses(&right.blob, Action::Right) >= 8, "{} of 9", chooses(&right.blob, Action::Right));
     }
 
     #[test]
     fn demonstrations_teach_the_teachers_choice_even_where_it_is_not_the_best() {
         // A teacher that always turns left, in a room whose goal is straight ahead.
-        let cfg = TrainConfig {
-            episodes: 20,
-            hidden: vec![8],
-            warmup: 64,
-            timeout_s: 5.0,
-            teacher: Some(always(Action::Left)),
-            teacher_episodes: 20,
-            teacher_epsilon: 0.0,
-            ..TrainConfig::default()
-        };
+        let cfg = TrainConfig { teacher_episodes: 20, teacher_epsilon: 0.0, ..taught(Action::Left) };
         let t = train(&mut [room()], &cfg, |_| {}).unwrap();
         assert!(t.demonstrations > 500, "{}", t.demonstrations);
         // On states like the ones it was shown, the learner turns left as taught.
