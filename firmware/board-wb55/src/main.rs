@@ -7,9 +7,15 @@
 //!
 //! | task | does | waits on |
 //! |---|---|---|
-//! | `main` → [`control_loop`] | every 10 ms: read the sensors (blocking I²C), hand the Pi's bytes to the controller, `step`, drive the motors, queue the frames, feed the watchdog | a 100 Hz [`Ticker`] |
+//! | `main` → [`control_loop`] | every 10 ms: read the sensors (blocking I²C), `command` the motor duties and drive them, `finish` the step and queue its frames, hand the Pi's bytes to the controller, feed the watchdog | a 100 Hz [`Ticker`] |
 //! | [`uart_rx`] | moves bytes from the DMA ring buffer into [`RX_PIPE`] | the UART (DMA half/full, idle line) |
 //! | [`uart_tx`] | writes [`TX_PIPE`] to the UART by DMA | [`TX_PIPE`] |
+//!
+//! The motors come first: `Controller::command` goes from the readings to the
+//! duties, the motors are written, and only then does the loop do link work —
+//! `Commanded::finish` (encoding frames, triggers, telemetry), queueing the
+//! frames, and decoding the Pi's bytes. The decisions are those of
+//! `Controller::step` with the bytes handed over before it (docs/firmware-qemu.md).
 //!
 //! The control loop never waits on the UART: it takes at most
 //! [`RX_BYTES_PER_STEP`] bytes per step from `RX_PIPE` (what 115 200 baud brings
@@ -45,14 +51,10 @@ use embassy_sync::pipe::Pipe;
 use embassy_time::{Duration, Instant, Ticker, with_timeout};
 use hybridnav_drivers::tof_array::ToFError;
 use hybridnav_firmware::dqn::{DEFAULT_BLOB, Mlp};
-use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind, Reading, Readings, SensorFault};
+use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind, RX_BYTES_PER_STEP, Reading, Readings, SensorFault};
 
 /// The control period.
 pub const PERIOD: Duration = Duration::from_millis(10);
-
-/// Most bytes from the Pi handed to the controller per step: 115 200 baud 8N1 is
-/// 11 520 bytes/s, 115.2 per 10 ms, rounded up.
-pub const RX_BYTES_PER_STEP: usize = 116;
 
 /// Pi → controller bytes (≈ 44 ms of line time).
 pub static RX_PIPE: Pipe<ThreadModeRawMutex, 512> = Pipe::new();
@@ -79,7 +81,7 @@ pub struct Counters {
     pub rx_errors: AtomicU32,
     /// Failed motor writes.
     pub motor_errors: AtomicU32,
-    /// Longest step, sensors to frames queued, in µs.
+    /// Longest step, sensors to the Pi's bytes decoded, in µs.
     pub max_step_us: AtomicU32,
     /// Longest sensor-read-start to motor-written time, in µs (budget 2 000).
     pub max_sensor_to_motor_us: AtomicU32,
@@ -184,9 +186,11 @@ async fn seed(rng: &mut embassy_stm32::rng::Rng<'static, embassy_stm32::peripher
     }
 }
 
-/// The 100 Hz loop. Never returns.
+/// The 100 Hz loop. Never returns. It borrows the controller (≈ 14 KiB, the
+/// DQN's weights included): an `async fn` that took it by value would hold it
+/// twice in its state (the argument, and the body's binding).
 async fn control_loop(
-    mut ctl: Controller<'static>,
+    ctl: &mut Controller,
     mut tof: board::Sensors,
     mut motors: board::Motors,
     mut watchdog: embassy_stm32::wdg::IndependentWatchdog<'static, embassy_stm32::peripherals::IWDG>,
@@ -199,25 +203,27 @@ async fn control_loop(
         let t0 = Instant::now();
         bump(&COUNTERS.steps);
         let readings = Readings { tof: tof.read_all().map(reading), goal: None };
-        if let Ok(n) = RX_PIPE.try_read(&mut rx) {
-            ctl.receive(&rx[..n]);
-        }
-        let out = ctl.step(&readings, t0.as_micros());
+        let commanded = ctl.command(&readings, t0.as_micros());
         let overrun = Instant::now() > slot_end;
-        let motor = if out.events.safe_stop || overrun {
-            if out.events.safe_stop {
+        let safe_stop = commanded.events().safe_stop;
+        let motor = if safe_stop || overrun {
+            if safe_stop {
                 bump(&COUNTERS.safe_stops);
             }
             motors.standby()
         } else {
-            motors.drive(out.motor.left, out.motor.right)
+            motors.drive(commanded.motor.left, commanded.motor.right)
         };
         if motor.is_err() {
             bump(&COUNTERS.motor_errors);
             let _ = motors.standby();
         }
         COUNTERS.max_sensor_to_motor_us.fetch_max(us(t0.elapsed()), Relaxed);
-        queue_frames(out.frames);
+        // Link work, after the motors.
+        queue_frames(commanded.finish().frames);
+        if let Ok(n) = RX_PIPE.try_read(&mut rx) {
+            ctl.receive(&rx[..n]);
+        }
         COUNTERS.max_step_us.fetch_max(us(t0.elapsed()), Relaxed);
         watchdog.pet();
         if overrun {
@@ -246,11 +252,14 @@ async fn main(spawner: Spawner) {
         }
     }
 
+    // The seed first: a network (8 KiB of weights in RAM) held across an
+    // `.await` would be stored in the task's state as well as in the controller.
+    let seed = seed(&mut b.rng).await;
     let policy = match Mlp::from_blob(DEFAULT_BLOB) {
         Ok(mlp) if b.use_dqn => PolicyKind::Dqn(mlp),
         _ => PolicyKind::QLearning,
     };
-    let mut ctl = Controller::new(ControllerConfig::default(), policy, seed(&mut b.rng).await);
+    let mut ctl = Controller::new(ControllerConfig::default(), policy, seed);
     ctl.set_epsilon(board::EPSILON);
 
     // A task that cannot be spawned leaves the loop without its link to the Pi;
@@ -263,5 +272,5 @@ async fn main(spawner: Spawner) {
     }
 
     b.watchdog.unleash();
-    control_loop(ctl, b.tof, b.motors, b.watchdog).await
+    control_loop(&mut ctl, b.tof, b.motors, b.watchdog).await
 }

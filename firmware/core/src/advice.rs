@@ -141,17 +141,19 @@ pub struct ActiveAdvice {
 impl ActiveAdvice {
     /// Starts following `v` at step `now_step` (100 Hz steps, 10 ms each).
     pub fn start(v: &ValidAdvice, now_step: u64, tail_ms: u16, reward_before: f32) -> Self {
-        let ttl_steps = u64::from(v.ttl_ms).div_ceil(10).max(1);
-        let n = v.actions.len().max(1) as u64;
+        // 32-bit arithmetic (hardware division on the Cortex-M4); a u16 TTL in
+        // 10 ms steps and at most a few actions fit with room to spare.
+        let ttl_steps = (u32::from(v.ttl_ms)).div_ceil(10).max(1);
+        let n = v.actions.len().max(1) as u32;
         let hold_steps = ttl_steps.div_ceil(n);
         Self {
             advice_id: v.advice_id,
             trigger_id: v.trigger_id,
             actions: v.actions.clone(),
             started_step: now_step,
-            hold_steps,
-            active_steps: hold_steps * n,
-            tail_steps: u64::from(tail_ms).div_ceil(10),
+            hold_steps: u64::from(hold_steps),
+            active_steps: u64::from(hold_steps) * u64::from(n),
+            tail_steps: u64::from(u32::from(tail_ms).div_ceil(10)),
             reward_before,
             reward_sum: 0.0,
             reward_n: 0,
@@ -164,7 +166,13 @@ impl ActiveAdvice {
         if k >= self.active_steps {
             return None;
         }
-        self.actions.get((k / self.hold_steps) as usize).copied()
+        // In u32 where it fits (it always does: k < active_steps, a TTL in
+        // steps): the Cortex-M4 divides 32 bits in hardware, 64 in a library call.
+        let i = match (u32::try_from(k), u32::try_from(self.hold_steps)) {
+            (Ok(k), Ok(h)) if h > 0 => (k / h) as usize,
+            _ => (k / self.hold_steps) as usize,
+        };
+        self.actions.get(i).copied()
     }
 
     /// The phase at `step`.

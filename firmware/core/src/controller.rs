@@ -6,6 +6,20 @@
 //! two-slot queue for the next step. The loop never waits for the Pi: without
 //! advice the local policy simply keeps driving.
 //!
+//! ## The tick: motors first
+//!
+//! A step has two halves. [`Controller::command`] goes from the readings to the
+//! motor command — sanitise, apply queued advice, the state, the reward, the
+//! shield, the Q update and the policy's choice — and nothing else: frames it
+//! produces (a Hello, an advice's Outcome) are queued as messages, not encoded.
+//! [`Commanded::finish`] then does the rest: it encodes the queued frames, ends
+//! horizons, runs the decision function (triggers), sends heartbeats and
+//! telemetry. [`Controller::step`] is both in one call. The board drives the
+//! motors between the two, and decodes the Pi's bytes
+//! ([`Controller::receive`], at most [`RX_BYTES_PER_STEP`] per tick) after
+//! them; the decisions are the same either way, only the time to the motor
+//! command changes (docs/firmware-qemu.md measures both halves).
+//!
 //! ## Advice over time
 //!
 //! * **Parameters are lent, not given.** An advised ε, α or speed holds for
@@ -50,19 +64,28 @@
 use crate::advice::{ActiveAdvice, Phase, Rejection, ValidAdvice, shield_allows, validate};
 use crate::config::ControllerConfig;
 use crate::decision::{AgentSample, DecisionFunction, Observation};
-use crate::discretise::State;
-use crate::dqn::{Mlp, dqn_inputs};
+use crate::discretise::{Band, State};
+use crate::dqn::{DQN_INPUTS, Mlp, Scratch, dqn_inputs};
 use crate::horizon::HorizonTracker;
 use crate::qlearning::{QTable, argmax, decay_epsilon, epsilon_greedy};
 use crate::reward::step_reward;
 use heapless::{Deque, Vec};
 use hybridnav_protocol::{
-    Action, Advice, AdviceSource, Decoder, FIRMWARE_VERSION, Heartbeat, Hello, HorizonEnd, McuCounters, Message,
-    N_ACTIONS, Outcome, Policy, Situation, Telemetry, TelemetryFlags, Trigger, encode,
+    Action, AdviceSource, Decoder, FIRMWARE_VERSION, Heartbeat, Hello, HorizonEnd, McuCounters, Message, N_ACTIONS,
+    Outcome, Policy, Situation, Telemetry, TelemetryFlags, Trigger, encode,
 };
 
 /// Size of the per-step output frame buffer.
 pub const OUT_BUF: usize = 768;
+
+/// Most bytes from the Pi a board hands to [`Controller::receive`] per 10 ms
+/// tick: 115 200 baud 8N1 carries 11 520 bytes/s, 115.2 per tick, rounded up.
+/// The rest waits for the next tick, so decoding is bounded per tick.
+pub const RX_BYTES_PER_STEP: usize = 116;
+
+/// Frames a step may queue before its motor command: a Hello and up to three
+/// Outcomes (two applied advices each ending the one before, one shield refusal).
+const EARLY_FRAMES: usize = 4;
 
 /// Horizons measured at once (triggers within `horizon_ms` of each other); a
 /// further trigger ends the oldest early.
@@ -155,12 +178,15 @@ pub enum EpisodeEnd {
 }
 
 /// The policy backend.
-#[derive(Clone, Copy, Debug)]
-pub enum PolicyKind<'a> {
+#[derive(Clone, Debug)]
+// No allocator on the MCU: the network's weights (8 KiB) live inline, and a
+// Q-learning controller carries the unused room (one controller per board).
+#[allow(clippy::large_enum_variant)]
+pub enum PolicyKind {
     /// Tabular Q-learning.
     QLearning,
     /// A DQN trained off-board (its blob says whether it was trained or hand-set).
-    Dqn(Mlp<'a>),
+    Dqn(Mlp),
 }
 
 /// What happened in a step, for the host (simulator plots, QEMU report).
@@ -205,6 +231,74 @@ pub struct StepOutput<'c> {
     pub events: StepEvents,
 }
 
+/// A step whose motor command is decided ([`Controller::command`]): drive
+/// [`Commanded::motor`], then [`Commanded::finish`] it. Holding the controller,
+/// it makes the two halves of a step come in order.
+#[must_use = "finish the step: its frames, triggers and telemetry come from `finish`"]
+pub struct Commanded<'c> {
+    ctl: &'c mut Controller,
+    /// Drive this.
+    pub motor: MotorCommand,
+    /// The action behind it.
+    pub action: Action,
+    rest: Rest,
+}
+
+/// An advice as [`Controller::receive`] queues it.
+#[derive(Clone)]
+struct Received {
+    advice: Result<ValidAdvice, Rejection>,
+    source: AdviceSource,
+    round: u8,
+}
+
+/// What the second half of a step needs from the first.
+struct Rest {
+    ev: StepEvents,
+    distances: [u16; 3],
+    state: State,
+    goal: Option<GoalFix>,
+    now_us: u64,
+    later: Later,
+}
+
+/// Work of the first half of a step that the motor command does not depend
+/// on, left to the second ([`Controller::catch_up`]).
+#[derive(Default)]
+struct Later {
+    /// The decision function's density window takes these bands.
+    bands: Option<[Band; 3]>,
+    /// An agent step closed: its bookkeeping and the decision function's sample.
+    agent: Option<AgentLater>,
+    /// The DQN's outputs are reported for these inputs (an advice chose the action).
+    inference: Option<[f32; DQN_INPUTS]>,
+}
+
+/// The deferred half of closing an agent step.
+struct AgentLater {
+    r: f32,
+    td: Option<f32>,
+    had_prev: bool,
+    sample: AgentSample,
+}
+
+impl<'c> Commanded<'c> {
+    /// What happened so far (e.g. `safe_stop`, `agent_step`, `advice_applied`);
+    /// [`Commanded::finish`] adds triggers, horizons, outcomes and telemetry.
+    pub fn events(&self) -> &StepEvents {
+        &self.rest.ev
+    }
+
+    /// The rest of the step, after the motors: encodes the frames queued before
+    /// the motor command, ends horizons, runs the decision function, sends
+    /// heartbeat and telemetry.
+    pub fn finish(self) -> StepOutput<'c> {
+        let Commanded { ctl, motor, action, rest } = self;
+        let events = ctl.finish_step(rest);
+        StepOutput { motor, action, frames: &ctl.out, events }
+    }
+}
+
 #[derive(Clone)]
 struct SensorGuard {
     last_good: [u16; 3],
@@ -212,12 +306,12 @@ struct SensorGuard {
     seen: [bool; 3],
 }
 
-/// The controller. `'a` is the lifetime of the DQN blob (flash on the MCU).
+/// The controller.
 /// `Clone` snapshots it whole (the simulator's counterfactual rollouts fork it).
 #[derive(Clone)]
-pub struct Controller<'a> {
+pub struct Controller {
     cfg: ControllerConfig,
-    policy: PolicyKind<'a>,
+    policy: PolicyKind,
     table: QTable,
     rng: oorandom::Rand32,
     epsilon: f32,
@@ -227,17 +321,23 @@ pub struct Controller<'a> {
     lent: [Option<(f32, u64)>; 3],
     decision: DecisionFunction,
     rx: Decoder,
-    pending: Deque<Advice, 2>,
+    pending: Deque<Received, 2>,
     advice: Option<ActiveAdvice>,
     /// A provisional (`rules`) advice awaiting its final one: its content and round.
     provisional: Option<(ValidAdvice, u8)>,
+    /// Triggers sent lately: id and MCU time in µs.
     recent_triggers: Deque<(u32, u64), 8>,
+    dqn_scratch: Scratch,
     horizons: Vec<HorizonTracker, MAX_HORIZONS>,
     step_reward: f32,
     sensors: SensorGuard,
     counters: McuCounters,
     boot_id: u32,
     out: Vec<u8, OUT_BUF>,
+    /// Frames queued while the motor command is being decided, encoded after it.
+    early: Deque<Message, EARLY_FRAMES>,
+    /// Whether frames are being queued (between `command` and `finish`).
+    deferring: bool,
     // episode and timing
     steps: u64,
     episode: u32,
@@ -263,10 +363,10 @@ pub struct Controller<'a> {
     hello_sent: bool,
 }
 
-impl<'a> Controller<'a> {
+impl Controller {
     /// A controller at boot. `seed` drives exploration and the boot id; the same
     /// seed and inputs give the same decisions on every target.
-    pub fn new(cfg: ControllerConfig, policy: PolicyKind<'a>, seed: u64) -> Self {
+    pub fn new(cfg: ControllerConfig, policy: PolicyKind, seed: u64) -> Self {
         let mut rng = oorandom::Rand32::new(seed);
         let boot_id = rng.rand_u32();
         Self {
@@ -282,12 +382,15 @@ impl<'a> Controller<'a> {
             advice: None,
             provisional: None,
             recent_triggers: Deque::new(),
+            dqn_scratch: Scratch::default(),
             horizons: Vec::new(),
             step_reward: 0.0,
             sensors: SensorGuard { last_good: [0; 3], fail_streak: [0; 3], seen: [false; 3] },
             counters: McuCounters::default(),
             boot_id,
             out: Vec::new(),
+            early: Deque::new(),
+            deferring: false,
             steps: 0,
             episode: 0,
             episode_step: 0,
@@ -416,14 +519,19 @@ impl<'a> Controller<'a> {
         self.advice.as_ref()
     }
 
-    /// Feeds bytes received from the Pi. Decoded advice is queued for the next
-    /// step (two slots; more are ignored and counted); anything else is counted.
+    /// Feeds bytes received from the Pi. Decoded advice is validated and
+    /// queued for the next step (two slots; more are ignored and counted);
+    /// anything else is counted. Link work: a board calls it after the motor
+    /// command, with at most [`RX_BYTES_PER_STEP`] bytes per tick.
     pub fn receive(&mut self, bytes: &[u8]) {
         for r in self.rx.feed(bytes) {
             match r {
                 Ok(Message::Advice(a)) => {
                     self.counters.rx_frames = self.counters.rx_frames.wrapping_add(1);
-                    if self.pending.push_back(a).is_err() {
+                    // Validation needs no clock: done here, off the motor path. Whether
+                    // its trigger is known is a question of time, for the step.
+                    let checked = Received { advice: validate(&a, &self.cfg.advice), source: a.source, round: a.round };
+                    if self.pending.push_back(checked).is_err() {
                         self.counters.advice_ignored = self.counters.advice_ignored.wrapping_add(1);
                     }
                 }
@@ -440,6 +548,40 @@ impl<'a> Controller<'a> {
     /// Decoder statistics of the Pi → MCU direction.
     pub fn rx_stats(&self) -> &hybridnav_protocol::DecoderStats {
         self.rx.stats()
+    }
+
+    /// Sends a Hello or an Outcome: queued while the motor command is being
+    /// decided (see the module docs), encoded at once otherwise.
+    fn send(&mut self, msg: Message, ev: &mut StepEvents) {
+        let msg = if self.deferring {
+            match self.early.push_back(msg) {
+                Ok(()) => return,
+                // More than the worst case: encode it now rather than lose it.
+                Err(m) => m,
+            }
+        } else {
+            msg
+        };
+        let ok = self.push_frame(&msg);
+        self.sent(&msg, ok, ev);
+    }
+
+    /// Bookkeeping of a frame [`Self::send`] encoded (`ok`) or could not.
+    fn sent(&mut self, msg: &Message, ok: bool, ev: &mut StepEvents) {
+        match msg {
+            Message::Hello(_) => self.hello_sent = ok,
+            Message::Outcome(_) => ev.outcome |= ok,
+            _ => {}
+        }
+    }
+
+    /// Encodes the frames queued before the motor command, in order.
+    fn flush_early(&mut self, ev: &mut StepEvents) {
+        self.deferring = false;
+        while let Some(msg) = self.early.pop_front() {
+            let ok = self.push_frame(&msg);
+            self.sent(&msg, ok, ev);
+        }
     }
 
     fn push_frame(&mut self, msg: &Message) -> bool {
@@ -498,27 +640,22 @@ impl<'a> Controller<'a> {
                 steps_active: a.steps_active(self.steps),
                 t_us: now_us,
             };
-            ev.outcome |= self.push_frame(&Message::Outcome(o));
+            self.send(Message::Outcome(o), ev);
         }
     }
 
-    fn trigger_known(&self, id: u32, now_ms: u64) -> bool {
-        self.recent_triggers
-            .iter()
-            .any(|(t, at)| *t == id && now_ms.saturating_sub(*at) <= u64::from(self.cfg.advice.max_age_ms))
+    fn trigger_known(&self, id: u32, now_us: u64) -> bool {
+        // In µs: no 64-bit division (a library call on the Cortex-M4) on the motor path.
+        let max_age_us = u64::from(self.cfg.advice.max_age_ms) * 1000;
+        self.recent_triggers.iter().any(|(t, at)| *t == id && now_us.saturating_sub(*at) <= max_age_us)
     }
 
     fn apply_pending(&mut self, now_us: u64, ev: &mut StepEvents) {
-        let now_ms = now_us / 1000;
         while let Some(a) = self.pending.pop_front() {
-            let checked = if self.trigger_known(a.trigger_id, now_ms) {
-                validate(&a, &self.cfg.advice)
-            } else {
-                Err(Rejection::UnknownTrigger)
-            };
-            let v = match checked {
-                Ok(v) => v,
-                Err(_) => {
+            let v = match a.advice {
+                Ok(v) if self.trigger_known(v.trigger_id, now_us) => v,
+                // Invalid, or its trigger unknown or too old.
+                _ => {
                     self.count_ignored(ev);
                     continue;
                 }
@@ -569,7 +706,7 @@ impl<'a> Controller<'a> {
             let cur = self.table.get(q.state, q.action);
             self.table.set(q.state, q.action, cur + q.delta);
         }
-        let until = self.steps + u64::from(v.ttl_ms).div_ceil(10).max(1);
+        let until = self.steps + u64::from(u32::from(v.ttl_ms).div_ceil(10).max(1));
         for (which, value) in [(LENT_EPSILON, v.epsilon), (LENT_ALPHA, v.alpha), (LENT_SPEED, v.speed)] {
             match value {
                 Some(x) if self.cfg.advice.lend_parameters => self.lent[which] = Some((x, until)),
@@ -595,27 +732,44 @@ impl<'a> Controller<'a> {
                 let e = self.epsilon();
                 epsilon_greedy(&self.table, s.id(), e, &mut self.rng)
             }
-            PolicyKind::Dqn(mlp) => {
-                let x = dqn_inputs(
-                    distances_mm,
-                    self.cfg.sensors.max_range_mm,
-                    goal.map(|g| g.bearing_rad),
-                    self.last_action,
-                );
-                self.q_row = mlp.forward(&x);
+            PolicyKind::Dqn(ref mlp) => {
+                let x = self.inputs(distances_mm, goal);
+                self.q_row = mlp.forward_in(&x, &mut self.dqn_scratch);
                 (argmax(&self.q_row).0, false)
             }
         }
     }
 
+    /// The DQN's inputs now.
+    fn inputs(&self, distances_mm: [u16; 3], goal: Option<GoalFix>) -> [f32; DQN_INPUTS] {
+        dqn_inputs(distances_mm, self.cfg.sensors.max_range_mm, goal.map(|g| g.bearing_rad), self.last_action)
+    }
+
     /// Closes the running agent step with reward `r` (Q update, bookkeeping).
     fn close_agent_step(&mut self, r: f32, next: Option<u8>) {
-        if let (Some((ps, pa)), PolicyKind::QLearning, true) = (self.prev, self.policy, self.cfg.learning.learn) {
-            let alpha = self.alpha();
-            let u = self.table.update(ps, pa, r, next, alpha, self.cfg.learning.gamma);
-            self.decision.observe_td(u.td_error);
+        let had_prev = self.prev.is_some();
+        let td = self.learn(r, next);
+        self.account(r, td, had_prev);
+        self.acc_reward = 0.0;
+    }
+
+    /// The Q update of the running agent step (Q-learning, learning on);
+    /// returns its TD error.
+    fn learn(&mut self, r: f32, next: Option<u8>) -> Option<f32> {
+        let (Some((ps, pa)), PolicyKind::QLearning, true) = (self.prev, &self.policy, self.cfg.learning.learn) else {
+            return None;
+        };
+        let alpha = self.alpha();
+        Some(self.table.update(ps, pa, r, next, alpha, self.cfg.learning.gamma).td_error)
+    }
+
+    /// The bookkeeping of a closed agent step: the TD statistics, the
+    /// episode's return, the advice's reward, the recent rewards.
+    fn account(&mut self, r: f32, td: Option<f32>, had_prev: bool) {
+        if let Some(td) = td {
+            self.decision.observe_td(td);
         }
-        if self.prev.is_some() {
+        if had_prev {
             self.episode_return += r;
             if let Some(a) = self.advice.as_mut() {
                 a.add_reward(r);
@@ -626,29 +780,56 @@ impl<'a> Controller<'a> {
             let _ = self.recent_rewards.push_back(r);
             self.last_reward = r;
         }
-        self.acc_reward = 0.0;
     }
 
-    /// One 100 Hz step. `now_us` is monotonic MCU time.
+    /// The work of the first half that the motor command does not need, in the
+    /// order the first half would have done it.
+    fn catch_up(&mut self, later: Later) {
+        if let Some(bands) = later.bands {
+            self.decision.observe_step(bands);
+        }
+        if let Some(a) = later.agent {
+            self.account(a.r, a.td, a.had_prev);
+            self.decision.observe_agent_step(a.sample, a.r);
+        }
+        if let (Some(x), PolicyKind::Dqn(mlp)) = (later.inference, &self.policy) {
+            self.q_row = mlp.forward_in(&x, &mut self.dqn_scratch);
+        }
+    }
+
+    /// One 100 Hz step: [`Controller::command`] and [`Commanded::finish`] in
+    /// one call. `now_us` is monotonic MCU time.
     pub fn step(&mut self, readings: &Readings, now_us: u64) -> StepOutput<'_> {
+        self.command(readings, now_us).finish()
+    }
+
+    /// The first half of a step: from the readings to the motor command (see
+    /// the module docs). Drive [`Commanded::motor`], then call
+    /// [`Commanded::finish`] for the frames.
+    pub fn command(&mut self, readings: &Readings, now_us: u64) -> Commanded<'_> {
         self.out.clear();
+        self.deferring = true;
         self.steps += 1;
         self.episode_step = self.episode_step.wrapping_add(1);
-        let now_ms = now_us / 1000;
         let mut ev = StepEvents::default();
         self.credit_mb = (self.credit_mb + i64::from(self.cfg.link.bytes_per_s) * 10)
             .min(i64::from(self.cfg.link.bytes_per_s) * 100);
 
         if !self.hello_sent {
-            let hello =
-                Hello { firmware: FIRMWARE_VERSION, boot_id: self.boot_id, policy: self.policy(), uptime_ms: now_ms };
-            self.hello_sent = self.push_frame(&Message::Hello(hello));
+            let hello = Hello {
+                firmware: FIRMWARE_VERSION,
+                boot_id: self.boot_id,
+                policy: self.policy(),
+                uptime_ms: now_us / 1000,
+            };
+            self.send(Message::Hello(hello), &mut ev);
         }
 
         self.apply_pending(now_us, &mut ev);
         self.expire_lent(self.steps);
         self.step_reward = 0.0;
 
+        let mut later = Later::default();
         let (action, motor, distances, state) = match self.sanitise(&readings.tof) {
             None => {
                 // Safe stop: motors off, no learning, no triggers, until the sensors answer.
@@ -661,24 +842,39 @@ impl<'a> Controller<'a> {
                 (Action::Stop, MotorCommand::STOP, d, State::new(d, None, &self.cfg.bands))
             }
             Some(d) => {
-                let (action, state) = self.drive(d, readings.goal, now_us, &mut ev);
+                let (action, state) = self.drive(d, readings.goal, now_us, &mut ev, &mut later);
                 (action, MotorCommand::of(action, self.speed()), d, state)
             }
         };
         self.last_action = action;
-        self.observe_horizons(distances, &mut ev);
+        let rest = Rest { ev, distances, state, goal: readings.goal, now_us, later };
+        Commanded { ctl: self, motor, action, rest }
+    }
 
+    /// The second half of a step (see [`Commanded::finish`]).
+    fn finish_step(&mut self, rest: Rest) -> StepEvents {
+        let Rest { mut ev, distances, state, goal, now_us, later } = rest;
+        self.catch_up(later);
+        self.flush_early(&mut ev);
+        self.observe_horizons(distances, &mut ev);
         if !ev.safe_stop {
-            self.decide(distances, state, readings.goal, now_us, ev.agent_step, &mut ev);
+            self.decide(distances, state, goal, now_us, ev.agent_step, &mut ev);
         }
         if self.advice.as_ref().is_some_and(|a| a.phase(self.steps) == Phase::Done) {
             self.finish_advice(false, now_us, &mut ev);
         }
-        self.emit_periodic(distances, state, action, now_us, &mut ev);
-        StepOutput { motor, action, frames: &self.out, events: ev }
+        self.emit_periodic(distances, state, self.last_action, now_us, &mut ev);
+        ev
     }
 
-    fn drive(&mut self, d: [u16; 3], goal: Option<GoalFix>, now_us: u64, ev: &mut StepEvents) -> (Action, State) {
+    fn drive(
+        &mut self,
+        d: [u16; 3],
+        goal: Option<GoalFix>,
+        now_us: u64,
+        ev: &mut StepEvents,
+        later: &mut Later,
+    ) -> (Action, State) {
         let bearing = goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
         let state = State::new(d, bearing, &self.cfg.bands);
         self.last_state = state.id();
@@ -691,7 +887,7 @@ impl<'a> Controller<'a> {
         let min_d = d.iter().copied().min().unwrap_or(0);
         self.step_reward = step_reward(&self.cfg.reward, progress, min_d);
         self.acc_reward += self.step_reward;
-        self.decision.observe_step(state.bands());
+        later.bands = Some(state.bands());
 
         let mut advised = self.advice.as_ref().and_then(|a| a.action_at(self.steps));
         if let Some(a) = advised
@@ -707,15 +903,30 @@ impl<'a> Controller<'a> {
             || advised != self.last_advised;
         if due {
             let r = self.acc_reward;
-            self.close_agent_step(r, Some(state.id()));
-            let (local, explored) = self.local_choice(state, d, goal);
+            let had_prev = self.prev.is_some();
+            let td = self.learn(r, Some(state.id()));
+            self.acc_reward = 0.0;
+            let (local, explored) = match advised {
+                // The advice drives: the network's outputs are only reported, so
+                // they are computed after the motor command.
+                Some(a) if matches!(self.policy, PolicyKind::Dqn(_)) => {
+                    later.inference = Some(self.inputs(d, goal));
+                    (a, false)
+                }
+                _ => self.local_choice(state, d, goal),
+            };
             let chosen = advised.unwrap_or(local);
             ev.agent_step = true;
             ev.explored = explored && advised.is_none();
             let low_q =
                 matches!(self.policy, PolicyKind::QLearning) && self.table.best(state.id()).1 < self.cfg.decision.q_low;
             let goal_mm = goal_m.map(|g| (g * 1000.0).clamp(0.0, u32::MAX as f32) as u32);
-            self.decision.observe_agent_step(AgentSample { state: state.id(), action: chosen, goal_mm, low_q }, r);
+            later.agent = Some(AgentLater {
+                r,
+                td,
+                had_prev,
+                sample: AgentSample { state: state.id(), action: chosen, goal_mm, low_q },
+            });
             self.prev = Some((state.id(), chosen));
             self.steps_since_decision = 0;
         }
@@ -771,7 +982,7 @@ impl<'a> Controller<'a> {
             if self.recent_triggers.is_full() {
                 self.recent_triggers.pop_front();
             }
-            let _ = self.recent_triggers.push_back((id, now_ms));
+            let _ = self.recent_triggers.push_back((id, now_us));
             ev.trigger = Some((id, situation));
             if self.horizons.is_full() {
                 let oldest = self.horizons.remove(0);
@@ -865,11 +1076,13 @@ impl<'a> Controller<'a> {
             EpisodeEnd::Collision => self.cfg.reward.collision,
             EpisodeEnd::Timeout => 0.0,
         };
+        let mut ev = StepEvents::default();
+        // Frames of a step whose `finish` never came.
+        self.flush_early(&mut ev);
         let r = self.acc_reward + terminal;
         // A timeout is not a terminal state of the task: bootstrap from where it stopped.
         let next = if end == EpisodeEnd::Timeout { Some(self.last_state) } else { None };
         self.close_agent_step(r, next);
-        let mut ev = StepEvents::default();
         self.finish_advice(false, now_us, &mut ev);
         let horizon_end = match end {
             EpisodeEnd::Goal => HorizonEnd::Goal,

@@ -68,6 +68,8 @@ pub enum BlobError {
     NotFinite,
     /// Flag bits this firmware does not know.
     Flags(u8),
+    /// More weights and biases than [`MAX_PARAMS`].
+    TooLarge(usize),
 }
 
 impl core::fmt::Display for BlobError {
@@ -80,14 +82,24 @@ impl core::fmt::Display for BlobError {
             BlobError::Crc => f.write_str("DQN blob CRC mismatch"),
             BlobError::NotFinite => f.write_str("DQN blob holds a NaN or infinite weight"),
             BlobError::Flags(v) => write!(f, "DQN blob has unknown flag bits {v:#04x}"),
+            BlobError::TooLarge(n) => write!(f, "DQN blob has {n} weights, more than the firmware's {MAX_PARAMS}"),
         }
     }
 }
 
-/// A validated network, borrowing its blob (flash on the MCU).
-#[derive(Clone, Copy, Debug)]
-pub struct Mlp<'a> {
-    weights: &'a [u8],
+/// Most weights and biases a network may hold: 4× the shipped 9-16-16-4
+/// (500), e.g. 9-32-32-4 (1 540). The motor-path budget is the tighter bound:
+/// at ~2 instructions per weight, 5 % of the 2 ms budget (≈ 2 100 instructions
+/// at the CPI bound, docs/firmware-qemu.md) leaves room for about 600.
+pub const MAX_PARAMS: usize = 2048;
+
+/// A validated network. The weights are parsed once, at load, into an aligned
+/// `f32` array in RAM, so that [`Mlp::forward`] reads them with one `VLDR`
+/// each from zero-wait SRAM instead of unaligned byte groups from flash
+/// (8 KiB of RAM; the blob itself is not kept).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    params: [f32; MAX_PARAMS],
     widths: [usize; MAX_LAYERS + 1],
     layers: usize,
     name: [u8; 16],
@@ -99,9 +111,10 @@ fn params_of(widths: &[usize]) -> usize {
     widths.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
 }
 
-impl<'a> Mlp<'a> {
-    /// Validates a blob (magic, version, shape, length, CRC, finite weights).
-    pub fn from_blob(blob: &'a [u8]) -> Result<Mlp<'a>, BlobError> {
+impl Mlp {
+    /// Validates a blob (magic, version, shape, length, CRC, finite weights)
+    /// and loads its weights.
+    pub fn from_blob(blob: &[u8]) -> Result<Mlp, BlobError> {
         if blob.len() < HEADER + 4 {
             return Err(BlobError::Length);
         }
@@ -138,18 +151,25 @@ impl<'a> Mlp<'a> {
         if blob.len() != widths_end + 4 * n + 4 {
             return Err(BlobError::Length);
         }
+        if n > MAX_PARAMS {
+            return Err(BlobError::TooLarge(n));
+        }
         let crc_at = blob.len() - 4;
         let crc = u32::from_le_bytes([blob[crc_at], blob[crc_at + 1], blob[crc_at + 2], blob[crc_at + 3]]);
         if BLOB_CRC.checksum(&blob[..crc_at]) != crc {
             return Err(BlobError::Crc);
         }
-        let weights = &blob[widths_end..crc_at];
-        if weights.chunks_exact(4).any(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite()) {
-            return Err(BlobError::NotFinite);
+        let mut params = [0f32; MAX_PARAMS];
+        let (words, _) = blob[widths_end..crc_at].as_chunks::<4>();
+        for (p, w) in params.iter_mut().zip(words) {
+            *p = f32::from_le_bytes(*w);
+            if !p.is_finite() {
+                return Err(BlobError::NotFinite);
+            }
         }
         let mut name = [0u8; 16];
         name.copy_from_slice(&blob[8..24]);
-        Ok(Mlp { weights, widths, layers, name, crc, flags })
+        Ok(Mlp { params, widths, layers, name, crc, flags })
     }
 
     /// The blob's name (up to 16 ASCII bytes).
@@ -179,32 +199,113 @@ impl<'a> Mlp<'a> {
         params_of(self.widths())
     }
 
-    /// The forward pass.
+    /// The forward pass. Every output is `b[o] + w[o][0]·x[0] + w[o][1]·x[1] + …`
+    /// summed in that order (never reassociated, never fused), so it is
+    /// bit-identical on the host and the MCU and to the blob's reference
+    /// semantics; only the instructions differ by layer width (see [`layer`]).
     pub fn forward(&self, input: &[f32; DQN_INPUTS]) -> [f32; N_ACTIONS] {
-        let mut a = [0f32; MAX_WIDTH];
-        let mut b = [0f32; MAX_WIDTH];
+        self.forward_in(input, &mut Scratch::default())
+    }
+
+    /// [`Mlp::forward`] with the activations in `scratch`, which the caller
+    /// keeps between calls: the controller's step then spends no instructions
+    /// zeroing 512 bytes of stack (≈ 450 instructions under QEMU).
+    pub fn forward_in(&self, input: &[f32; DQN_INPUTS], scratch: &mut Scratch) -> [f32; N_ACTIONS] {
+        let [x, y] = &mut scratch.0;
+        let (mut a, mut b) = (x, y);
         a[..DQN_INPUTS].copy_from_slice(input);
-        // The weights as 4-byte groups: each becomes one (unaligned) 32-bit load
-        // on the Cortex-M4, instead of four byte loads and shifts.
-        let (words, _) = self.weights.as_chunks::<4>();
         let mut at = 0;
         for l in 0..self.layers {
             let (n_in, n_out) = (self.widths[l], self.widths[l + 1]);
-            let w = &words[at..at + n_in * n_out];
-            let bias = &words[at + n_in * n_out..at + n_in * n_out + n_out];
+            let w = &self.params[at..at + n_in * n_out];
+            let bias = &self.params[at + n_in * n_out..at + n_in * n_out + n_out];
             at += n_in * n_out + n_out;
-            for (o, (row, bo)) in w.chunks_exact(n_in).zip(bias).enumerate() {
-                let mut acc = f32::from_le_bytes(*bo);
-                for (x, wi) in a[..n_in].iter().zip(row) {
-                    acc += f32::from_le_bytes(*wi) * x;
-                }
-                b[o] = if l + 1 < self.layers && acc < 0.0 { 0.0 } else { acc };
+            let (x, y) = (&a[..n_in], &mut b[..n_out]);
+            if l + 1 < self.layers {
+                layer::<true>(w, bias, x, y);
+            } else {
+                layer::<false>(w, bias, x, y);
             }
             core::mem::swap(&mut a, &mut b);
         }
         let mut out = [0f32; N_ACTIONS];
         out.copy_from_slice(&a[..N_ACTIONS]);
         out
+    }
+}
+
+/// The activations of [`Mlp::forward_in`]: two layers' worth, reused between
+/// calls (their contents do not matter; every layer writes before it reads).
+#[derive(Clone, Debug)]
+pub struct Scratch([[f32; MAX_WIDTH]; 2]);
+
+impl Default for Scratch {
+    fn default() -> Self {
+        Scratch([[0.0; MAX_WIDTH]; 2])
+    }
+}
+
+/// One layer `y = act(W·x + b)`, by input width: the common widths get a
+/// kernel of their own ([`dense`]), the rest the plain loop ([`dense_any`]).
+#[inline(always)]
+fn layer<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    match x.len() {
+        4 => dense::<4, RELU>(w, b, x, y),
+        8 => dense::<8, RELU>(w, b, x, y),
+        DQN_INPUTS => dense::<DQN_INPUTS, RELU>(w, b, x, y),
+        16 => dense::<16, RELU>(w, b, x, y),
+        32 => dense::<32, RELU>(w, b, x, y),
+        _ => dense_any::<RELU>(w, b, x, y),
+    }
+}
+
+/// [`layer`] for `N` inputs known at compile time: the inputs stay in FPU
+/// registers, rows go four at a time (four sums in flight, one loop trip per
+/// four rows), so each weight costs one load and one multiply-accumulate
+/// (`VLDR` + chained `VMLA`, which rounds the product before the add, as
+/// `acc += w * x` does on the host). Each sum keeps its own order.
+#[inline(always)]
+fn dense<const N: usize, const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    let Some((xs, _)) = x.split_first_chunk::<N>() else { return };
+    let (rows, _) = w.as_chunks::<N>();
+    let (quads, rest) = rows.as_chunks::<4>();
+    let (b_quads, b_rest) = b.as_chunks::<4>();
+    let (y_quads, y_rest) = y.as_chunks_mut::<4>();
+    for ((r, bq), yq) in quads.iter().zip(b_quads).zip(y_quads.iter_mut()) {
+        let mut acc = *bq;
+        for i in 0..N {
+            for k in 0..4 {
+                acc[k] += r[k][i] * xs[i];
+            }
+        }
+        for k in 0..4 {
+            yq[k] = act::<RELU>(acc[k]);
+        }
+    }
+    for ((row, bo), yo) in rest.iter().zip(b_rest).zip(y_rest.iter_mut()) {
+        let mut acc = *bo;
+        for i in 0..N {
+            acc += row[i] * xs[i];
+        }
+        *yo = act::<RELU>(acc);
+    }
+}
+
+/// ReLU or the identity.
+#[inline(always)]
+fn act<const RELU: bool>(v: f32) -> f32 {
+    if RELU && v < 0.0 { 0.0 } else { v }
+}
+
+/// [`dense`] for widths without a kernel of their own: the same sums, in the
+/// same order.
+fn dense_any<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    for ((row, bo), yo) in w.chunks_exact(x.len()).zip(b).zip(y.iter_mut()) {
+        let mut acc = *bo;
+        for (wi, xi) in row.iter().zip(x) {
+            acc += wi * xi;
+        }
+        *yo = act::<RELU>(acc);
     }
 }
 
@@ -347,6 +448,58 @@ mod tests {
         let y = mlp.forward(&x);
         assert!(close(y, [0.9, 1.05, -0.55, 0.25]), "{y:?}");
         assert_eq!(argmax(&y).0, Action::Left);
+    }
+
+    /// The plain definition: each output's sum from its bias, inputs in order.
+    fn reference(widths: &[usize], params: &[f32], x: &[f32; DQN_INPUTS]) -> [f32; N_ACTIONS] {
+        let mut a: std::vec::Vec<f32> = x.to_vec();
+        let mut at = 0;
+        for l in 0..widths.len() - 1 {
+            let (n_in, n_out) = (widths[l], widths[l + 1]);
+            let (w, b) = (&params[at..at + n_in * n_out], &params[at + n_in * n_out..at + n_in * n_out + n_out]);
+            at += n_in * n_out + n_out;
+            a = (0..n_out)
+                .map(|o| {
+                    let mut acc = b[o];
+                    for i in 0..n_in {
+                        acc += w[o * n_in + i] * a[i];
+                    }
+                    if l + 2 < widths.len() && acc < 0.0 { 0.0 } else { acc }
+                })
+                .collect();
+        }
+        [a[0], a[1], a[2], a[3]]
+    }
+
+    #[test]
+    fn every_kernel_gives_the_bits_of_the_plain_sums() {
+        // Widths with a kernel of their own (4, 8, 9, 16, 32) and without (5, 13, 64),
+        // with row counts that are and are not multiples of four.
+        let shapes: [&[usize]; 7] =
+            [&[9, 16, 16, 4], &[9, 8, 4], &[9, 4], &[9, 4, 4], &[9, 32, 5, 4], &[9, 13, 7, 4], &[9, 64, 9, 4]];
+        let mut rng = oorandom::Rand32::new(11);
+        let mut scratch = Scratch::default();
+        let mut buf = std::vec![0u8; 64 * 1024];
+        for widths in shapes {
+            let params: std::vec::Vec<f32> = (0..params_of(widths)).map(|_| rng.rand_float() * 2.0 - 1.0).collect();
+            let n = write_blob("k", widths, &params, 0, &mut buf).unwrap();
+            let mlp = Mlp::from_blob(&buf[..n]).unwrap();
+            for _ in 0..50 {
+                let x: [f32; DQN_INPUTS] = core::array::from_fn(|_| rng.rand_float() * 2.0 - 1.0);
+                let want = reference(widths, &params, &x).map(f32::to_bits);
+                assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?}");
+                assert_eq!(mlp.forward(&x).map(f32::to_bits), want, "{widths:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_blob_larger_than_the_firmware_holds_is_refused() {
+        let widths = [9, 64, 64, 4];
+        let params = std::vec![0.0f32; params_of(&widths)];
+        let mut buf = std::vec![0u8; 64 * 1024];
+        let n = write_blob("big", &widths, &params, 0, &mut buf).unwrap();
+        assert_eq!(Mlp::from_blob(&buf[..n]).err(), Some(BlobError::TooLarge(params.len())));
     }
 
     #[test]

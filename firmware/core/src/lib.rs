@@ -7,7 +7,8 @@
 //! `#![no_std]`, has no allocator, and never blocks: the same code runs on the
 //! STM32WB55 board, under QEMU, and inside the simulator as a virtual MCU.
 //!
-//! Entry point: [`Controller::step`]. Module map:
+//! Entry point: [`Controller::step`] (or its two halves, [`Controller::command`]
+//! for the motors and [`Commanded::finish`] for the rest). Module map:
 //!
 //! | module | owns |
 //! |---|---|
@@ -42,7 +43,8 @@ pub mod scenario;
 
 pub use config::ControllerConfig;
 pub use controller::{
-    Controller, EpisodeEnd, GoalFix, MotorCommand, PolicyKind, Reading, Readings, SensorFault, StepEvents, StepOutput,
+    Commanded, Controller, EpisodeEnd, GoalFix, MotorCommand, PolicyKind, RX_BYTES_PER_STEP, Reading, Readings,
+    SensorFault, StepEvents, StepOutput,
 };
 pub use discretise::{N_STATES, State};
 pub use dqn::Mlp;

@@ -40,10 +40,11 @@
 //!
 //! ## Measuring
 //!
-//! [`run`] brackets every [`Controller::receive`], [`Controller::step`] and
-//! [`Controller::end_episode`] call with [`Probe::start`] / [`Probe::stop`] and then
-//! names the path the call took ([`Path`]); the QEMU binary counts instructions
-//! there, the host passes [`NoProbe`].
+//! [`run`] brackets every [`Controller::receive`] and [`Controller::end_episode`]
+//! call, and each step's two halves ([`Controller::command`], the sensor-to-motor
+//! path, and [`Commanded::finish`]), with [`Probe::start`] / [`Probe::stop`] and
+//! then names the path the call took ([`Path`]); the QEMU binary counts
+//! instructions there, the host passes [`NoProbe`].
 //!
 //! [`run`]: crate::scenario::run
 //! [`Report::actions_digest`]: crate::scenario::Report::actions_digest
@@ -62,6 +63,8 @@
 //! [`Controller`]: crate::Controller
 //! [`Controller::receive`]: crate::Controller::receive
 //! [`Controller::step`]: crate::Controller::step
+//! [`Controller::command`]: crate::Controller::command
+//! [`Commanded::finish`]: crate::Commanded::finish
 //! [`Controller::end_episode`]: crate::Controller::end_episode
 
 use crate::config::ControllerConfig;
@@ -203,12 +206,20 @@ impl Path {
     }
 }
 
-/// Brackets the measured calls of [`run`].
+/// Brackets the measured calls of [`run`]. A step is measured in its two
+/// halves: [`Controller::command`] (`start`, `stop`, [`Probe::motor`]), then
+/// [`Commanded::finish`](crate::Commanded::finish) (`start`, `stop`,
+/// [`Probe::record`] with the step's path).
+///
+/// [`Controller::command`]: crate::Controller::command
 pub trait Probe {
     /// Right before a measured call.
     fn start(&mut self);
     /// Right after it.
     fn stop(&mut self);
+    /// The call just stopped was the sensor-to-motor half of the step that
+    /// [`Probe::record`] names next.
+    fn motor(&mut self);
     /// Names the path of the call just stopped.
     fn record(&mut self, path: Path);
 }
@@ -219,6 +230,7 @@ pub struct NoProbe;
 impl Probe for NoProbe {
     fn start(&mut self) {}
     fn stop(&mut self) {}
+    fn motor(&mut self) {}
     fn record(&mut self, _: Path) {}
 }
 
@@ -823,7 +835,7 @@ fn digest_step(actions: &mut Fnv1a, action: Action, motor: MotorCommand) {
 }
 
 fn run_phase<P: Probe>(
-    c: &mut Controller<'_>,
+    c: &mut Controller,
     segments: &[Segment],
     policy: Policy,
     probe: &mut P,
@@ -871,8 +883,14 @@ fn run_phase<P: Probe>(
             let readings = sim.readings(s, j);
             let now = sim.t_us;
             probe.start();
-            let out = c.step(&readings, now);
+            let commanded = c.command(&readings, now);
             probe.stop();
+            probe.motor();
+            let (motor, action) = (commanded.motor, commanded.action);
+            probe.start();
+            let out = commanded.finish();
+            probe.stop();
+            debug_assert!(out.motor == motor && out.action == action);
             let ev = out.events;
             probe.record(if ev.safe_stop {
                 Path::SafeStop

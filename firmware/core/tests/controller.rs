@@ -47,7 +47,7 @@ fn advice_for(trigger_id: u32, actions: &[Action], ttl_ms: u16) -> Vec<u8> {
 }
 
 /// Steps until a trigger is sent; returns its id and the step time.
-fn run_until_trigger(c: &mut Controller<'_>, d: [u16; 3], t0: u64) -> (u32, u64) {
+fn run_until_trigger(c: &mut Controller, d: [u16; 3], t0: u64) -> (u32, u64) {
     for k in 0..1000u64 {
         let t = t0 + k * 10_000;
         let out = c.step(&readings(d, 5.0), t);
@@ -108,6 +108,30 @@ fn a_collision_is_a_terminal_penalty_and_decays_epsilon() {
     assert!((c.table().get(s, Action::Forward) + 1.0).abs() < 1e-5);
     assert!((c.epsilon() - 0.995).abs() < 1e-6);
     assert_eq!(c.episode(), 1);
+}
+
+#[test]
+fn the_two_halves_of_a_step_send_what_step_sends_even_when_the_second_never_comes() {
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
+    let close_front = [60, 2000, 2000];
+    let (id, t) = run_until_trigger(&mut c, close_front, 0);
+    c.receive(&advice_for(id, &[Action::Forward], 500));
+    let r = readings(close_front, 5.0);
+    let mut whole = c.clone();
+    let step_frames = whole.step(&r, t + 10_000).frames.to_vec();
+    // The refusal's outcome is queued before the motor command, encoded after it.
+    assert!(outcomes(&decode(&step_frames)).iter().any(|o| o.refused && o.trigger_id == id));
+    let mut halves = c.clone();
+    let commanded = halves.command(&r, t + 10_000);
+    assert!(commanded.events().shield_refused && !commanded.events().outcome);
+    let out = commanded.finish();
+    assert!(out.events.outcome);
+    assert_eq!(out.frames, &step_frames[..]);
+    // A step whose second half never comes loses no frame: the episode's end sends it.
+    let mut dropped = c.clone();
+    let _ = dropped.command(&r, t + 10_000);
+    let o = outcomes(&decode(dropped.end_episode(EpisodeEnd::Timeout, t + 20_000)));
+    assert!(o.iter().any(|o| o.refused && o.trigger_id == id), "{o:?}");
 }
 
 #[test]

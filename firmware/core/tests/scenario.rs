@@ -29,6 +29,7 @@ fn the_scenario_is_deterministic() {
 #[derive(Default)]
 struct Counter {
     open: bool,
+    motor_halves: u32,
     paths: [u32; scenario::N_PATHS],
 }
 
@@ -40,6 +41,10 @@ impl Probe for Counter {
     fn stop(&mut self) {
         assert!(self.open, "stop without start");
         self.open = false;
+    }
+    fn motor(&mut self) {
+        assert!(!self.open);
+        self.motor_halves += 1;
     }
     fn record(&mut self, path: Path) {
         assert!(!self.open);
@@ -62,5 +67,7 @@ fn every_path_is_measured() {
     let steps: u32 =
         Path::ALL.iter().filter(|p| !p.is_receive() && **p != Path::EndEpisode).map(|p| c.paths[p.index()]).sum();
     assert_eq!(steps, r.steps);
+    // Every step's sensor-to-motor half was measured on its own.
+    assert_eq!(c.motor_halves, r.steps);
     assert!(c.paths[Path::Trigger(Situation::QTableEnhancement).index()] > 0);
 }

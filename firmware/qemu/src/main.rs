@@ -9,15 +9,18 @@
 //! 2. every scenario check (`check ok NAME` / `check FAILED NAME`);
 //! 3. the `digest` line, which `firmware/scripts/qemu-test.sh` compares with the
 //!    host's (`cargo run -p hybridnav-firmware --example scenario_digest`);
-//! 4. min / median / max instructions per path of `Controller::step`, `receive`
-//!    and `end_episode`, and the worst 10 ms tick (receive + step);
-//! 5. last, `worst_step_budget_fraction=F`: the worst tick's MCU-time estimate at
-//!    64 MHz with [`CPI_BOUND`] cycles per instruction, over the 2 ms budget. A tick
-//!    is the `receive` of that 10 ms's UART bytes plus the `step`, so F bounds the
-//!    worst step alone (also printed) from above.
+//! 4. min / median / max instructions per path of a step (`Controller::command` +
+//!    `Commanded::finish`), of `receive` and of `end_episode`; per step path also
+//!    the worst sensor-to-motor half (`command`) alone;
+//! 5. the worst sensor-to-motor path against [`MOTOR_LIMIT`] of the 2 ms budget,
+//!    and the worst 10 ms tick (the `receive` of that 10 ms's UART bytes plus the
+//!    whole step) against [`TICK_LIMIT`] of the 10 ms period, both as MCU-time
+//!    estimates at 64 MHz with [`CPI_BOUND`] cycles per instruction;
+//! 6. last, `worst_step_budget_fraction=F`: the worst sensor-to-motor path over
+//!    the 2 ms budget (what tooling reads).
 //!
 //! It exits through semihosting with EXIT_SUCCESS only when the counter is exact,
-//! every check passed and the worst tick fits the budget (QEMU's exit code 0).
+//! every check passed and both limits hold (QEMU's exit code 0).
 //!
 //! ## Counting instructions
 //!
@@ -48,8 +51,20 @@ pub const MCU_HZ: u64 = 64_000_000;
 /// prefetch buffer and the ART cache, VDIV.F32/VSQRT.F32 = 14 cycles, LDR/STR = 2,
 /// taken branches 1 + pipeline refill (2–4), multi-cycle LDM/STM/PUSH/POP.
 pub const CPI_BOUND: u64 = 3;
-/// The sensor-to-motor budget of one step, µs.
+/// The sensor-to-motor budget of one step, µs (DESIGN.md §5).
 pub const BUDGET_US: u64 = 2_000;
+/// The share of [`BUDGET_US`] the sensor-to-motor path should stay within
+/// (issue 11's target). Not met yet by the DQN paths: the report names them.
+pub const MOTOR_TARGET: f64 = 0.05;
+/// The share of [`BUDGET_US`] the worst sensor-to-motor path may use before
+/// the run fails: the measured worst (0.057, a DQN inference in the step that
+/// applies an advice) with a little room, so that a regression fails while the
+/// target is not met (docs/firmware-qemu.md).
+pub const MOTOR_LIMIT: f64 = 0.065;
+/// The control period, µs.
+pub const PERIOD_US: u64 = 10_000;
+/// The share of [`PERIOD_US`] the worst whole tick may use.
+pub const TICK_LIMIT: f64 = 0.30;
 /// Virtual ns per SysTick tick: QEMU's mps2 system clock is 25 MHz.
 pub const INSNS_PER_TICK: u32 = 40;
 
@@ -154,6 +169,9 @@ struct Counter {
     n: usize,
     dropped: u32,
     pending_rx: Option<(u32, Path)>,
+    pending_motor: u32,
+    /// Worst sensor-to-motor half per step path.
+    motor_max: [u32; N_PATHS],
     ticks: u32,
     worst_tick: (u32, u32, Option<Path>, Path),
 }
@@ -167,6 +185,8 @@ impl Counter {
             n: 0,
             dropped: 0,
             pending_rx: None,
+            pending_motor: 0,
+            motor_max: [0; N_PATHS],
             ticks: 0,
             worst_tick: (0, 0, None, Path::Plain),
         }
@@ -210,8 +230,20 @@ impl Probe for Counter {
         self.last = (raw_between(a, b) - self.overhead).clamp(0, i64::from(u32::MAX)) as u32;
     }
 
+    fn motor(&mut self) {
+        self.pending_motor = self.last;
+    }
+
     fn record(&mut self, path: Path) {
-        let n = self.last;
+        // A step is its two halves: the motor half measured before, this one.
+        let n = if path.is_receive() || path == Path::EndEpisode {
+            self.last
+        } else {
+            let motor = core::mem::take(&mut self.pending_motor);
+            let m = &mut self.motor_max[path.index()];
+            *m = (*m).max(motor);
+            motor + self.last
+        };
         if self.n < MAX_SAMPLES {
             self.samples[self.n] = ((path.index() as u64) << 32) | u64::from(n);
             self.n += 1;
@@ -222,7 +254,8 @@ impl Probe for Counter {
             self.pending_rx = Some((n, path));
             return;
         }
-        // A 10 ms tick is the bytes received since the last step plus the step.
+        // A 10 ms tick is the bytes received since the last step plus the step
+        // (on the board: the step, then the bytes that came in during it).
         let (rx, rx_path) = match self.pending_rx.take() {
             Some((c, p)) => (c, Some(p)),
             None => (0, None),
@@ -311,10 +344,11 @@ fn micro(out: &mut Out, c: &mut Counter) {
     {
         if let Ok(mlp) = hybridnav_firmware::Mlp::from_blob(blob) {
             let x = black_box(dqn_inputs([400, 300, 350], 2000, Some(0.3), Action::Left));
+            let mut scratch = hybridnav_firmware::dqn::Scratch::default();
             let n = c.measure(|| {
-                black_box(black_box(&mlp).forward(&x));
+                black_box(black_box(&mlp).forward_in(&x, black_box(&mut scratch)));
             });
-            let _ = writeln!(out, "micro: Mlp::forward {label:<28} {n:>6} instructions ({} weights)", mlp.params());
+            let _ = writeln!(out, "micro: Mlp::forward_in {label:<28} {n:>6} instructions ({} weights)", mlp.params());
         }
     }
     let t = black_box(Message::Telemetry(Telemetry {
@@ -411,7 +445,11 @@ fn main() -> ! {
     let n = c.n;
     c.samples[..n].sort_unstable();
     let _ = writeln!(out, "instructions per call (exact; CPI bound {CPI_BOUND}, {} MHz):", MCU_HZ / 1_000_000);
-    let _ = writeln!(out, "  {:<28} {:>6} {:>7} {:>7} {:>7} {:>9}", "path", "calls", "min", "median", "max", "max_us");
+    let _ = writeln!(
+        out,
+        "  {:<28} {:>6} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9}",
+        "path", "calls", "min", "median", "max", "max_us", "to_motor", "motor_us"
+    );
     let mut at = 0;
     let mut worst_per_path = [0u32; N_PATHS];
     for path in Path::ALL {
@@ -427,7 +465,7 @@ fn main() -> ! {
         let v = |i: usize| (group[i] & 0xFFFF_FFFF) as u32;
         let (min, med, max) = (v(0), v(group.len() / 2), v(group.len() - 1));
         worst_per_path[path.index()] = max;
-        let _ = writeln!(
+        let _ = write!(
             out,
             "  {:<28} {:>6} {:>7} {:>7} {:>7} {:>9.1}",
             path.name(),
@@ -437,6 +475,12 @@ fn main() -> ! {
             max,
             estimate_us(max)
         );
+        let m = c.motor_max[path.index()];
+        if path.is_receive() || path == Path::EndEpisode {
+            let _ = writeln!(out);
+        } else {
+            let _ = writeln!(out, " {:>9} {:>9.1}", m, estimate_us(m));
+        }
     }
     if let Some(p) = Path::ALL
         .iter()
@@ -455,18 +499,50 @@ fn main() -> ! {
         rx_path.map(Path::name).unwrap_or("no receive"),
         estimate_us(worst)
     );
-    let fraction = estimate_us(worst) / BUDGET_US as f64;
-    let fits = fraction <= 1.0;
+    let tick_fraction = estimate_us(worst) / PERIOD_US as f64;
+    let _ = writeln!(out, "worst tick share of the {PERIOD_US} us period: {tick_fraction:.4} (limit {TICK_LIMIT})");
+    let Some(motor_path) = Path::ALL.iter().copied().max_by_key(|p| c.motor_max[p.index()]) else {
+        unreachable_exit(&mut out)
+    };
+    let motor_worst = c.motor_max[motor_path.index()];
+    let fraction = estimate_us(motor_worst) / BUDGET_US as f64;
+    let _ = writeln!(
+        out,
+        "worst sensor-to-motor path: {motor_worst} instructions, {} ({:.1} us) = {fraction:.4} of the {BUDGET_US} us budget (limit {MOTOR_LIMIT})",
+        motor_path.name(),
+        estimate_us(motor_worst)
+    );
+    let over: u32 = Path::ALL
+        .iter()
+        .filter(|p| estimate_us(c.motor_max[p.index()]) / BUDGET_US as f64 > MOTOR_TARGET)
+        .map(|p| {
+            let _ = writeln!(out, "over the {MOTOR_TARGET} target: {}", p.name());
+            1
+        })
+        .sum();
+    let _ = writeln!(out, "sensor-to-motor paths over the {MOTOR_TARGET} target: {over}");
     if !exact {
         let _ = writeln!(out, "FAIL: the instruction counter is not exact (was QEMU started with -icount shift=0?)");
     }
-    if !fits {
-        let _ = writeln!(out, "FAIL: the worst tick exceeds the {BUDGET_US} us budget");
+    if fraction > MOTOR_LIMIT {
+        let _ =
+            writeln!(out, "FAIL: the worst sensor-to-motor path exceeds {MOTOR_LIMIT} of the {BUDGET_US} us budget");
     }
-    passed &= fits;
+    if tick_fraction > TICK_LIMIT {
+        let _ = writeln!(out, "FAIL: the worst tick exceeds {TICK_LIMIT} of the {PERIOD_US} us period");
+    }
+    passed &= fraction <= MOTOR_LIMIT && tick_fraction <= TICK_LIMIT;
     let _ = writeln!(out, "result: {}", if passed { "PASS" } else { "FAIL" });
     let _ = writeln!(out, "worst_step_budget_fraction={fraction:.4}");
     debug::exit(if passed { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
+    #[allow(clippy::empty_loop)]
+    loop {}
+}
+
+/// Ends the run as failed (a path list without paths cannot happen).
+fn unreachable_exit(out: &mut Out) -> ! {
+    let _ = writeln!(out, "result: FAIL");
+    debug::exit(debug::EXIT_FAILURE);
     #[allow(clippy::empty_loop)]
     loop {}
 }

@@ -352,12 +352,12 @@ fn agent_step(world: &mut World, view: &mut View, a: Action, ctx: &StepCtx) -> (
 /// turns that avoid near-miss penalties), which the learner could not tell
 /// apart from the network's choices and learned as timeouts
 /// (docs/experiment.md, *The trained DQN*).
-struct Teacher<'a> {
-    mlp: Mlp<'a>,
+struct Teacher {
+    mlp: Mlp,
     lookahead: usize,
 }
 
-impl Teacher<'_> {
+impl Teacher {
     fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
         hybridnav_firmware::qlearning::argmax(&self.mlp.forward(s)).0
     }
@@ -436,14 +436,14 @@ fn margin_loss(q: &Tensor, a_e: &[u32], margin: f32, dev: &Device) -> Result<Ten
     Ok((best - taken)?.mean_all()?)
 }
 
-/// The network being trained, its target copy, its optimiser and the blob the
-/// actor runs.
+/// The network being trained, its target copy, its optimiser and the
+/// firmware network the actor runs (loaded from the blob it would ship as).
 struct Learner {
     net: Net,
     target: Vec<(Tensor, Tensor)>,
     opt: AdamW,
     widths: Vec<usize>,
-    actor_blob: Vec<u8>,
+    actor: Mlp,
     updates: usize,
 }
 
@@ -454,14 +454,13 @@ impl Learner {
         let net = Net::new(&widths, rng, dev)?;
         let target = net.snapshot()?;
         let opt = AdamW::new(net.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
-        let actor_blob = net.blob(&widths, &cfg.name)?;
-        Ok(Learner { net, target, opt, widths, actor_blob, updates: 0 })
+        let actor = actor_of(&net, &widths, &cfg.name)?;
+        Ok(Learner { net, target, opt, widths, actor, updates: 0 })
     }
 
     /// The actor's greedy action on `s`.
-    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Result<Action, TrainError> {
-        let mlp = Mlp::from_blob(&self.actor_blob).map_err(|_| TrainError::Shape(self.widths.clone()))?;
-        Ok(hybridnav_firmware::qlearning::argmax(&mlp.forward(s)).0)
+    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
+        hybridnav_firmware::qlearning::argmax(&self.actor.forward(s)).0
     }
 
     /// One update on `batch`; copies the target and the actor when due.
@@ -472,10 +471,15 @@ impl Learner {
             self.target = self.net.snapshot()?;
         }
         if self.updates.is_multiple_of(cfg.actor_sync.max(1)) {
-            self.actor_blob = self.net.blob(&self.widths, &cfg.name)?;
+            self.actor = actor_of(&self.net, &self.widths, &cfg.name)?;
         }
         Ok(())
     }
+}
+
+/// The firmware's network with `net`'s current weights, through its blob.
+fn actor_of(net: &Net, widths: &[usize], name: &str) -> Result<Mlp, TrainError> {
+    Mlp::from_blob(&net.blob(widths, name)?).map_err(|_| TrainError::Shape(widths.to_vec()))
 }
 
 /// One double-DQN update on a sampled batch (the rows with a teacher's label
@@ -596,7 +600,7 @@ pub fn train(
             } else if let Some(t) = teaching {
                 t.choose(world, &view, prev, &ctx)
             } else {
-                learner.greedy(&s)?
+                learner.greedy(&s)
             };
             let label = match (teaching, labelling) {
                 (Some(_), _) => (!explore).then_some(a.index() as u32),

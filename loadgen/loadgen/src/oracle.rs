@@ -87,7 +87,7 @@ const ROLLOUT_ADVICE_ID: u32 = 0xfff0_0000;
 /// sent trigger `trigger_id` at `now_us`, whose motor command `motor` is still
 /// to be driven; `advice` (wire bytes) reaches the controller `delay_ms` later.
 pub fn rollout(
-    mut ctl: Controller<'_>,
+    mut ctl: Controller,
     mut world: World,
     motor: MotorCommand,
     now_us: u64,
@@ -131,7 +131,7 @@ pub fn rollout(
 
 /// Rolls out every candidate answer to `trigger` (see the module docs).
 pub fn label_trigger(
-    ctl: &Controller<'_>,
+    ctl: &Controller,
     world: &World,
     motor: MotorCommand,
     now_us: u64,

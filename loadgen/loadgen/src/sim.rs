@@ -297,12 +297,12 @@ fn outcome_name(o: Outcome) -> &'static str {
 }
 
 /// Loads a DQN blob file for the rest of the process (the controller borrows it).
-fn load_blob(path: Option<&Path>) -> anyhow::Result<&'static [u8]> {
+fn load_blob(path: Option<&Path>) -> anyhow::Result<std::borrow::Cow<'static, [u8]>> {
     match path {
-        None => Ok(DEFAULT_BLOB),
+        None => Ok(DEFAULT_BLOB.into()),
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("cannot read DQN blob {}", p.display()))?;
-            Ok(Box::leak(bytes.into_boxed_slice()))
+            Ok(bytes.into())
         }
     }
 }
@@ -369,15 +369,12 @@ pub struct SimRun {
 }
 
 /// The policy of a run, recorded in `setup`.
-fn policy_of(
-    o: &SimOptions,
-    setup: &mut BTreeMap<&'static str, serde_json::Value>,
-) -> anyhow::Result<PolicyKind<'static>> {
+fn policy_of(o: &SimOptions, setup: &mut BTreeMap<&'static str, serde_json::Value>) -> anyhow::Result<PolicyKind> {
     if !o.method.dqn() {
         return Ok(PolicyKind::QLearning);
     }
     let blob = load_blob(o.dqn_blob.as_deref())?;
-    let mlp = Mlp::from_blob(blob).map_err(|e| anyhow::anyhow!("DQN blob: {e}"))?;
+    let mlp = Mlp::from_blob(&blob).map_err(|e| anyhow::anyhow!("DQN blob: {e}"))?;
     setup.insert(
         "dqn_blob",
         serde_json::json!({
@@ -394,9 +391,9 @@ fn policy_of(
 /// The virtual MCU, with the Q-table loaded when one is given.
 fn controller_of(
     o: &SimOptions,
-    policy: PolicyKind<'static>,
+    policy: PolicyKind,
     setup: &mut BTreeMap<&'static str, serde_json::Value>,
-) -> anyhow::Result<Controller<'static>> {
+) -> anyhow::Result<Controller> {
     let mut ccfg = o.controller;
     ccfg.decision.enabled = o.method.llm();
     let mut ctl = Controller::new(ccfg, policy, o.seed);
@@ -459,7 +456,7 @@ struct Played {
 /// A snapshot at a trigger, for the oracle.
 struct Fork {
     trigger: hybridnav_protocol::Trigger,
-    ctl: Controller<'static>,
+    ctl: Controller,
     world: World,
     motor: hybridnav_firmware::MotorCommand,
     now_us: u64,
@@ -469,7 +466,7 @@ struct Fork {
 struct Rig<'o> {
     o: &'o SimOptions,
     world: World,
-    ctl: Controller<'static>,
+    ctl: Controller,
     services: Option<Services>,
     recorder: Option<Recorder>,
     g: Gathered,
