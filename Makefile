@@ -10,12 +10,13 @@ export CARGO_TERM_COLOR ?= never
 # Where cargo puts the binaries (CARGO_TARGET_DIR when set).
 BIN := $(or $(CARGO_TARGET_DIR),target)/debug
 
-.PHONY: help deps model build test lint fmt demo bench soak firmware firmware-qemu experiment experiment-quick train-dqn readme-check clean
+.PHONY: help deps model build test lint fmt demo bench bench-llm soak firmware firmware-qemu experiment experiment-quick train-dqn readme-check clean
 
 help:
 	@echo "make demo           simulated robot + real services + local LLM, report in out/demo/"
 	@echo "make test           fmt, clippy, every test, the QEMU firmware check"
 	@echo "make bench          criterion and HDR benchmarks (figures in docs/benchmarks.md)"
+	@echo "make bench-llm      the model's answer time per situation through the services: SmolLM2 and a TinyLlama-shaped model, out/bench-llm.json"
 	@echo "make soak           the captures through the services for SOAK_MINUTES (20), out/soak/"
 	@echo "make firmware       build the STM32WB55 board binary, report flash/RAM"
 	@echo "make firmware-qemu  run the firmware under QEMU, report instructions per step"
@@ -70,6 +71,14 @@ readme-check:
 bench: deps model
 	$(CARGO) build --release -p serial-ingress
 	$(CARGO) bench --workspace
+
+# The model's answer time through the real services, per situation: the default
+# model and a TinyLlama-1.1B-shaped one with random weights, created once into
+# models/ (scripts/make-tinyllama-shape.sh). docs/benchmarks.md.
+bench-llm: deps model build
+	scripts/make-tinyllama-shape.sh
+	$(BIN)/loadgen bench-llm --model smollm2-135m=models/SmolLM2-135M-Instruct.Q4_1.gguf \
+	  --model tinyllama-shape=models/tinyllama-shape-q4_0.gguf --out out/bench-llm.json
 
 # The service set under the committed captures in a loop (docs/benchmarks.md).
 SOAK_MINUTES ?= 20

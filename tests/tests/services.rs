@@ -128,6 +128,14 @@ fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame_from_the_model
         eprintln!("{:<28} {:<4} {:<9} {:>6.1} ms", s.name(), p.name(), src.name(), dt.as_secs_f64() * 1000.0);
     }
     assert_eq!(sources.len(), 11);
+    // The worker counts the tokens its model ran on (what `loadgen bench-llm`
+    // reads): every prompt was rendered, part of it restored from a warm prefix.
+    let mut m = Monitor::new(&rig.services.config, "e2e-situations-mon").unwrap();
+    let counted = |c: &std::collections::HashMap<String, u64>| c.get("llm").is_some_and(|n| *n >= 11);
+    assert!(m.wait_for("llm-worker", Duration::from_secs(5), counted).unwrap());
+    let c = m.counters("llm-worker");
+    let (prompt, evaluated) = (c["prompt_tokens"], c["evaluated_tokens"]);
+    assert!(prompt >= 11 * 100 && evaluated > 0 && evaluated < prompt, "{c:?}");
 }
 
 #[test]

@@ -10,10 +10,13 @@
 //! * `loadgen soak`: the committed captures through the real services in a
 //!   loop for a stated time; memory, descriptors, store size, drops, restarts
 //!   and latency over time (`make soak`).
+//! * `loadgen bench-llm`: the model's answer time per situation through the
+//!   real services, the store filled (`make bench-llm`).
 //! * `loadgen oracle`: agreement and regret per situation from decision files.
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
 
+mod bench_llm;
 mod calibrate;
 mod corrupt;
 mod decisions;
@@ -57,6 +60,9 @@ enum Command {
     /// Summarise oracle-labelled decisions (`sim --oracle --decisions` files):
     /// agreement and regret per situation, and the margin calibration they give.
     Oracle(OracleArgs),
+    /// The model's answer time through the real services, per situation, with
+    /// the store filled (`make bench-llm`; out/bench-llm.json).
+    BenchLlm(bench_llm::BenchLlmArgs),
     /// Soak: the committed captures through the real services in a loop for a
     /// stated time; memory, descriptors, store size, drops and latency over time.
     Soak(soak::SoakArgs),
@@ -480,6 +486,11 @@ fn main() -> anyhow::Result<()> {
         Command::Experiment(a) => experiment::run(a),
         Command::TrainDqn(a) => train_dqn::run(a),
         Command::Oracle(a) => cmd_oracle(a),
+        Command::BenchLlm(a) => {
+            let rows = bench_llm::run(&a)?;
+            println!("bench-llm: {} rows in {}", rows.len(), a.out.display());
+            Ok(())
+        }
         Command::Soak(a) => {
             if cmd_soak(a)? {
                 Ok(())

@@ -89,6 +89,12 @@ struct Stats {
     model_ms_max: AtomicU64,
     prefix_hits: AtomicU64,
     prefix_misses: AtomicU64,
+    /// Tokens of the rendered prompts the model ran on, since start.
+    prompt_tokens: AtomicU64,
+    /// Of which evaluated (not restored from a cached prefix).
+    evaluated_tokens: AtomicU64,
+    /// Tokens generated.
+    generated_tokens: AtomicU64,
     /// 0 loading, 1 loaded, 2 unavailable (the fallback answers everything).
     model_state: AtomicU64,
     warm_prefixes: AtomicU64,
@@ -135,6 +141,9 @@ impl Stats {
             ("model_ms_max", g(&self.model_ms_max)),
             ("prefix_hits", g(&self.prefix_hits)),
             ("prefix_misses", g(&self.prefix_misses)),
+            ("prompt_tokens", g(&self.prompt_tokens)),
+            ("evaluated_tokens", g(&self.evaluated_tokens)),
+            ("generated_tokens", g(&self.generated_tokens)),
             ("model_state", g(&self.model_state)),
             ("warm_prefixes", g(&self.warm_prefixes)),
             ("rss_kb", rss_kb()),
@@ -180,6 +189,9 @@ fn publish(p: &mut Publisher<topic::Advice>, job: &Job, d: &Decision, stats: &St
     if let Some(g) = &d.generation {
         b.model_us = g.elapsed.as_micros() as u32;
         stats.model_ms_max.fetch_max(g.elapsed.as_millis() as u64, Ordering::Relaxed);
+        stats.prompt_tokens.fetch_add(g.prompt_tokens as u64, Ordering::Relaxed);
+        stats.evaluated_tokens.fetch_add(g.prompt_tokens.saturating_sub(g.cached_tokens) as u64, Ordering::Relaxed);
+        stats.generated_tokens.fetch_add(g.generated as u64, Ordering::Relaxed);
     }
     b.queue_us = job.received.elapsed().as_micros() as u32;
     stats.count(d.reason);
