@@ -75,9 +75,11 @@ bench: deps model
 # The model's answer time through the real services, per situation: the default
 # model and a TinyLlama-1.1B-shaped one with random weights, created once into
 # models/ (scripts/make-tinyllama-shape.sh). docs/benchmarks.md.
+BENCH_LLM_REQUESTS ?= 20
 bench-llm: deps model build
 	scripts/make-tinyllama-shape.sh
-	$(BIN)/loadgen bench-llm --model smollm2-135m=models/SmolLM2-135M-Instruct.Q4_1.gguf \
+	$(BIN)/loadgen bench-llm --requests $(BENCH_LLM_REQUESTS) \
+	  --model smollm2-135m=models/SmolLM2-135M-Instruct.Q4_1.gguf \
 	  --model tinyllama-shape=models/tinyllama-shape-q4_0.gguf --out out/bench-llm.json
 
 # The service set under the committed captures in a loop (docs/benchmarks.md).

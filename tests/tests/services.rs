@@ -134,8 +134,8 @@ fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame_from_the_model
     let counted = |c: &std::collections::HashMap<String, u64>| c.get("llm").is_some_and(|n| *n >= 11);
     assert!(m.wait_for("llm-worker", Duration::from_secs(5), counted).unwrap());
     let c = m.counters("llm-worker");
-    let (prompt, evaluated) = (c["prompt_tokens"], c["evaluated_tokens"]);
-    assert!(prompt >= 11 * 100 && evaluated > 0 && evaluated < prompt, "{c:?}");
+    let (runs, prompt, evaluated) = (c["model_runs"], c["prompt_tokens"], c["evaluated_tokens"]);
+    assert!(runs >= 11 && prompt >= runs * 100 && evaluated > 0 && evaluated < prompt, "{c:?}");
 }
 
 #[test]

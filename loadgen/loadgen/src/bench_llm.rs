@@ -16,9 +16,11 @@
 //! histogram, the final advice: the model's, or the rules' when the model
 //! missed its deadline), the share the model answered (`model_answer_share`:
 //! the worker only uses a model answer that finished before the deadline), and
-//! mean tokens per request from the llm-worker's counters (`prompt_tokens_cold`:
-//! the rendered prompt; `prompt_tokens_evaluated`: what was evaluated after the
-//! cached prefix; `generated_tokens`). Anytime situations also get the rules'
+//! mean tokens per model run (a request the model finished before its
+//! deadline) from the llm-worker's counters (`prompt_tokens_cold`: the rendered
+//! prompt; `prompt_tokens_evaluated`: what was evaluated after the cached
+//! prefix; `generated_tokens`); a request its cost estimate refused at once, or
+//! one cut or finished after the deadline, is no run (0 when none finished). Anytime situations also get the rules'
 //! provisional answer at once; it is not what is timed.
 
 use anyhow::{Context, bail};
@@ -56,6 +58,10 @@ pub struct BenchLlmArgs {
     /// is replaced by each `--model`'s).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Where each model's services keep their config, store and log
+    /// (`DIR/LABEL/`; default: a temporary directory, removed after the run).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     /// Where the figures go (JSON list of rows).
     #[arg(long, default_value = "out/bench-llm.json")]
     pub out: PathBuf,
@@ -89,12 +95,16 @@ pub struct Row {
 }
 
 /// The llm-worker counters a situation's tokens come from.
-#[derive(Default, Clone, Copy)]
+#[derive(Default, Clone)]
 struct Tokens {
     requests: u64,
+    /// Requests the model finished before their deadline (the token counts are theirs).
+    runs: u64,
     prompt: u64,
     evaluated: u64,
     generated: u64,
+    /// Why the rules answered instead (`fb_*` counters: deadline, expired, invalid…).
+    fallbacks: std::collections::BTreeMap<String, u64>,
 }
 
 impl Tokens {
@@ -102,18 +112,39 @@ impl Tokens {
         let g = |k: &str| c.get(k).copied().unwrap_or(0);
         Tokens {
             requests: g("requests"),
+            runs: g("model_runs"),
             prompt: g("prompt_tokens"),
             evaluated: g("evaluated_tokens"),
             generated: g("generated_tokens"),
+            fallbacks: c.iter().filter(|(k, _)| k.starts_with("fb_")).map(|(k, v)| (k.clone(), *v)).collect(),
         }
     }
 
-    fn since(self, before: Tokens) -> Tokens {
+    fn since(&self, before: &Tokens) -> Tokens {
+        let d = |a: u64, b: u64| a.saturating_sub(b);
         Tokens {
-            requests: self.requests - before.requests.min(self.requests),
-            prompt: self.prompt - before.prompt.min(self.prompt),
-            evaluated: self.evaluated - before.evaluated.min(self.evaluated),
-            generated: self.generated - before.generated.min(self.generated),
+            requests: d(self.requests, before.requests),
+            runs: d(self.runs, before.runs),
+            prompt: d(self.prompt, before.prompt),
+            evaluated: d(self.evaluated, before.evaluated),
+            generated: d(self.generated, before.generated),
+            fallbacks: self
+                .fallbacks
+                .iter()
+                .map(|(k, v)| (k.clone(), d(*v, before.fallbacks.get(k).copied().unwrap_or(0))))
+                .filter(|(_, v)| *v > 0)
+                .collect(),
+        }
+    }
+
+    fn add(&mut self, o: &Tokens) {
+        self.requests += o.requests;
+        self.runs += o.runs;
+        self.prompt += o.prompt;
+        self.evaluated += o.evaluated;
+        self.generated += o.generated;
+        for (k, v) in &o.fallbacks {
+            *self.fallbacks.entry(k.clone()).or_default() += v;
         }
     }
 }
@@ -187,12 +218,21 @@ fn bench_model(
     label: &str,
     path: &Path,
 ) -> anyhow::Result<Vec<Row>> {
-    let work = tempfile::tempdir().context("work dir")?;
+    let tmp = tempfile::tempdir().context("work dir")?;
+    let work = match &a.work_dir {
+        Some(d) => d.join(label),
+        None => tmp.path().to_path_buf(),
+    };
+    std::fs::create_dir_all(&work).with_context(|| format!("cannot create {}", work.display()))?;
     let mut cfg = base.clone();
     cfg.llm.model = path.display().to_string();
     cfg.prompt.deadline_ms = a.deadline_ms;
-    let stored = fill_store(&work.path().join("rag.sqlite"), a.examples)?;
-    let opts = ServiceOptions::new(cfg, work.path(), "bench-llm");
+    let store = work.join("rag.sqlite");
+    for f in [store.clone(), work.join("rag.sqlite-wal"), work.join("rag.sqlite-shm")] {
+        let _ = std::fs::remove_file(f);
+    }
+    let stored = fill_store(&store, a.examples)?;
+    let opts = ServiceOptions::new(cfg, &work, "bench-llm");
     let load = Instant::now();
     let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(900), true)?;
     eprintln!(
@@ -218,27 +258,26 @@ fn bench_model(
             std::thread::sleep(Duration::from_millis(a.pause_ms));
         }
         let after = worker_tokens(&mut mon, Some(before.requests + a.requests as u64))?;
-        m.tokens = after.since(before);
+        m.tokens = after.since(&before);
         all.hist.add(&m.hist)?;
         all.by_model += m.by_model;
-        let tk = m.tokens;
-        all.tokens = Tokens {
-            requests: all.tokens.requests + tk.requests,
-            prompt: all.tokens.prompt + tk.prompt,
-            evaluated: all.tokens.evaluated + tk.evaluated,
-            generated: all.tokens.generated + tk.generated,
-        };
+        all.tokens.add(&m.tokens);
         let row = row_of(label, t.situation().name(), &m);
         eprintln!(
-            "bench-llm: {label} {:<27} p50 {:>7.1} p99 {:>7.1} ms, model {:>3.0} %",
+            "bench-llm: {label} {:<27} p50 {:>7.1} p99 {:>7.1} ms, model {:>3.0} %, {} runs: evaluated {:>5.1} of {:>5.1} tokens, rules because {:?}",
             row.situation,
             row.p50_ms,
             row.p99_ms,
-            100.0 * row.model_answer_share
+            100.0 * row.model_answer_share,
+            m.tokens.runs,
+            row.prompt_tokens_evaluated,
+            row.prompt_tokens_cold,
+            m.tokens.fallbacks
         );
         rows.push(row);
     }
     rows.push(row_of(label, "all", &all));
+    eprintln!("bench-llm: {label} all: rules because {:?}", all.tokens.fallbacks);
     drop(link);
     drop(set);
     Ok(rows)
@@ -247,7 +286,7 @@ fn bench_model(
 fn row_of(model: &str, situation: &str, m: &Measured) -> Row {
     let q = |p: f64| m.hist.value_at_quantile(p) as f64 / 1000.0;
     let n = m.hist.len() as usize;
-    let per = |x: u64| if m.tokens.requests == 0 { 0.0 } else { x as f64 / m.tokens.requests as f64 };
+    let per = |x: u64| if m.tokens.runs == 0 { 0.0 } else { x as f64 / m.tokens.runs as f64 };
     Row {
         model: model.into(),
         situation: situation.into(),
@@ -313,6 +352,7 @@ mod tests {
             pause_ms: 0,
             deadline_ms: 1000,
             config: None,
+            work_dir: None,
             out: PathBuf::from("x.json"),
         };
         assert_eq!(models_of(&a, "m.gguf").unwrap(), vec![("smollm2-135m".to_string(), PathBuf::from("m.gguf"))]);

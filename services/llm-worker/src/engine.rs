@@ -482,6 +482,9 @@ impl Engine for LlamaEngine {
             firsts.push(id);
         }
         let (n_prefix, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
+        // A batch is not interrupted: a ranking that finished after the deadline
+        // is too late to be the model's answer (the rules' is used instead).
+        Self::check(deadline, started)?;
         // The prefix's cached state no longer matches sequence 0 past the
         // prefix; the next request drops the tail (load_prefix) as usual.
         let logits = self.ctx.get_logits_ith(-1);

@@ -89,12 +89,17 @@ struct Stats {
     model_ms_max: AtomicU64,
     prefix_hits: AtomicU64,
     prefix_misses: AtomicU64,
-    /// Tokens of the rendered prompts the model ran on, since start.
+    /// Requests the model finished before their deadline (an evaluation the
+    /// deadline cut, or one that finished after it, returns no generation).
+    model_runs: AtomicU64,
+    /// Tokens of the rendered prompts of those runs, since start.
     prompt_tokens: AtomicU64,
     /// Of which evaluated (not restored from a cached prefix).
     evaluated_tokens: AtomicU64,
     /// Tokens generated.
     generated_tokens: AtomicU64,
+    /// Model answers dropped because the deadline had answered their request.
+    late: AtomicU64,
     /// 0 loading, 1 loaded, 2 unavailable (the fallback answers everything).
     model_state: AtomicU64,
     warm_prefixes: AtomicU64,
@@ -141,9 +146,11 @@ impl Stats {
             ("model_ms_max", g(&self.model_ms_max)),
             ("prefix_hits", g(&self.prefix_hits)),
             ("prefix_misses", g(&self.prefix_misses)),
+            ("model_runs", g(&self.model_runs)),
             ("prompt_tokens", g(&self.prompt_tokens)),
             ("evaluated_tokens", g(&self.evaluated_tokens)),
             ("generated_tokens", g(&self.generated_tokens)),
+            ("late_dropped", g(&self.late)),
             ("model_state", g(&self.model_state)),
             ("warm_prefixes", g(&self.warm_prefixes)),
             ("rss_kb", rss_kb()),
@@ -189,9 +196,6 @@ fn publish(p: &mut Publisher<topic::Advice>, job: &Job, d: &Decision, stats: &St
     if let Some(g) = &d.generation {
         b.model_us = g.elapsed.as_micros() as u32;
         stats.model_ms_max.fetch_max(g.elapsed.as_millis() as u64, Ordering::Relaxed);
-        stats.prompt_tokens.fetch_add(g.prompt_tokens as u64, Ordering::Relaxed);
-        stats.evaluated_tokens.fetch_add(g.prompt_tokens.saturating_sub(g.cached_tokens) as u64, Ordering::Relaxed);
-        stats.generated_tokens.fetch_add(g.generated as u64, Ordering::Relaxed);
     }
     b.queue_us = job.received.elapsed().as_micros() as u32;
     stats.count(d.reason);
@@ -250,10 +254,24 @@ fn inference(
                 std::thread::sleep(left);
             }
         }
+        if engine.is_some() {
+            queue.begin(&job);
+        }
         let d = decide(engine.as_mut().map(|e| e as &mut dyn Engine), &job.req, &llm, id);
         if let Some(e) = engine.as_ref() {
             stats.prefix_hits.store(e.hits, Ordering::Relaxed);
             stats.prefix_misses.store(e.misses, Ordering::Relaxed);
+        }
+        if let Some(g) = d.as_ref().and_then(|d| d.generation.as_ref()) {
+            stats.model_runs.fetch_add(1, Ordering::Relaxed);
+            stats.prompt_tokens.fetch_add(g.prompt_tokens as u64, Ordering::Relaxed);
+            stats.evaluated_tokens.fetch_add(g.prompt_tokens.saturating_sub(g.cached_tokens) as u64, Ordering::Relaxed);
+            stats.generated_tokens.fetch_add(g.generated as u64, Ordering::Relaxed);
+        }
+        if queue.end() {
+            // The bus thread answered it with the rules at its deadline.
+            stats.late.fetch_add(1, Ordering::Relaxed);
+            continue;
         }
         match d {
             Some(d) => publish(&mut advice, &job, &d, &stats),
@@ -301,11 +319,19 @@ fn run(cfg: Config) -> anyhow::Result<()> {
     info!(namespace = %cfg.bus.namespace, model = %cfg.llm.model, "llm-worker starting");
     let mut seq = 0u64;
     while !shutdown.requested() {
-        // While requests wait, wake often enough to answer the ones that expire.
-        let cap = if queue.is_empty() { Duration::from_millis(250) } else { Duration::from_millis(10) };
+        // While requests wait or the model works, wake often enough to answer
+        // the ones that expire.
+        let idle = queue.is_empty() && !queue.busy();
+        let cap = if idle { Duration::from_millis(250) } else { Duration::from_millis(10) };
         let timeout = health.until_due().clamp(Duration::from_millis(1), cap);
         if let Err(e) = ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout) {
             warn!(error = ?e, "waitset");
+        }
+        if let Some(job) = queue.take_overdue(margin) {
+            let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+            if let Some(d) = worker::overdue(&job.req, &cfg.llm, id) {
+                publish(&mut advice, &job, &d, &stats);
+            }
         }
         for job in queue.take_expired(margin) {
             let id = ids.fetch_add(1, Ordering::Relaxed) as u32;

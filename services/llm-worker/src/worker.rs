@@ -19,7 +19,7 @@ use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 /// A queued request.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Job {
     /// The request.
     pub req: PromptRequest,
@@ -56,11 +56,16 @@ impl Ord for Job {
     }
 }
 
-/// The queue between the bus thread and the inference thread.
+/// The queue between the bus thread and the inference thread, and the job
+/// the model is working on: the bus thread answers both at their deadlines,
+/// since a batch of the model's evaluation cannot be interrupted (a
+/// TinyLlama-sized tail takes seconds on 2 cores, docs/benchmarks.md).
 #[derive(Default)]
 pub struct Queue {
     heap: Mutex<(BinaryHeap<Job>, bool)>,
     ready: Condvar,
+    /// The job the model works on, and whether its deadline already answered it.
+    in_flight: Mutex<Option<(Job, bool)>>,
 }
 
 impl Queue {
@@ -94,6 +99,36 @@ impl Queue {
             std::mem::take(&mut g.0).into_vec().into_iter().partition(|j| deadline_of(&j.req, margin).is_none());
         g.0 = keep.into();
         expired
+    }
+
+    /// The model starts on `job`: from now on [`Queue::take_overdue`] answers it
+    /// at its deadline if the model has not by then.
+    pub fn begin(&self, job: &Job) {
+        *self.in_flight.lock().unwrap_or_else(|p| p.into_inner()) = Some((job.clone(), false));
+    }
+
+    /// The model is done with its job; returns whether the deadline answered it
+    /// already (the model's decision is then too late and must not be published).
+    pub fn end(&self) -> bool {
+        self.in_flight.lock().unwrap_or_else(|p| p.into_inner()).take().is_some_and(|(_, answered)| answered)
+    }
+
+    /// The job the model works on, once, if its deadline (less `margin`) has
+    /// passed: the caller answers it with the rules now.
+    pub fn take_overdue(&self, margin: Duration) -> Option<Job> {
+        let mut g = self.in_flight.lock().unwrap_or_else(|p| p.into_inner());
+        match g.as_mut() {
+            Some((job, answered)) if !*answered && deadline_of(&job.req, margin).is_none() => {
+                *answered = true;
+                Some(job.clone())
+            }
+            _ => None,
+        }
+    }
+
+    /// Whether the model works on a job.
+    pub fn busy(&self) -> bool {
+        self.in_flight.lock().map(|g| g.is_some()).unwrap_or(false)
     }
 
     /// Whether no job waits.
@@ -149,6 +184,13 @@ fn rules_decision(
 
 fn fallback_decision(t: &Trigger, cfg: &LlmConfig, round: u8, advice_id: u32, reason: FallbackReason) -> Decision {
     rules_decision(t, cfg, round, advice_id, reason, AdviceSource::Fallback)
+}
+
+/// The rules' answer to a request whose deadline passed while the model was
+/// still working on it (reason `deadline`). `None` for a malformed trigger.
+pub fn overdue(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Option<Decision> {
+    let t = Trigger::try_from(&req.header.trigger).ok()?;
+    Some(fallback_decision(&t, cfg, req.header.round, advice_id, FallbackReason::Deadline))
 }
 
 /// The provisional answer of anytime advice: the rules' at once, source `rules`.
@@ -454,5 +496,22 @@ mod tests {
         assert_eq!(e.iter().map(|j| j.seq).collect::<Vec<_>>(), vec![0]);
         assert!(!q.is_empty());
         assert_eq!(q.pop(Duration::ZERO).map(|j| j.seq), Some(1));
+    }
+
+    #[test]
+    fn the_job_the_model_works_on_is_answered_once_at_its_deadline_and_its_late_answer_dropped() {
+        let q = Queue::default();
+        // In time: nothing overdue, the model's answer counts.
+        q.begin(&Job { req: request(Situation::HighRiskAvoidance, 0, 5000), received: Instant::now(), seq: 0 });
+        assert!(q.busy());
+        assert!(q.take_overdue(Duration::ZERO).is_none());
+        assert!(!q.end(), "answered in time: publish it");
+        assert!(!q.busy());
+        // Past its deadline: taken once for the rules, then the model's answer is dropped.
+        q.begin(&Job { req: request(Situation::HighRiskAvoidance, 0, -5), received: Instant::now(), seq: 1 });
+        assert_eq!(q.take_overdue(Duration::ZERO).map(|j| j.seq), Some(1));
+        assert!(q.take_overdue(Duration::ZERO).is_none(), "answered once");
+        assert!(q.end(), "too late: drop it");
+        assert!(q.take_overdue(Duration::ZERO).is_none());
     }
 }
