@@ -8,6 +8,9 @@
 //! which dominates both mechanisms and differs between runs if left to the
 //! scheduler.
 //!
+//! A third iceoryx2 variant spins for a bounded time (`SPIN`) polling for the
+//! sample before it blocks on the listener: issue 11's "short bounded spin".
+//!
 //! Run: `cargo bench -p hybridnav-benches --bench bus_hop` (`make bench`).
 use hdrhistogram::Histogram;
 use hybridnav_bus::{Bus, BusOutcome, BusTelemetry, Subscriber, topic};
@@ -37,18 +40,63 @@ fn spawn(role: &str, arg: &str, cpu: usize) -> Child {
         .expect("spawn echo")
 }
 
-fn echo_iox(ns: &str, poll: bool) {
+/// How a side waits for the other's sample.
+#[derive(Clone, Copy, PartialEq)]
+enum Wait {
+    /// Block on the listener (what the services do).
+    Event,
+    /// Poll without ever blocking.
+    Poll,
+    /// Poll for up to `SPIN`, then block.
+    Spin,
+}
+
+/// The bounded spin before blocking: a little more than one event-driven hop
+/// across cores on this VM, so a prompt answer is caught spinning.
+const SPIN: Duration = Duration::from_micros(50);
+
+impl Wait {
+    fn role(self) -> &'static str {
+        match self {
+            Wait::Event => "iox-echo",
+            Wait::Poll => "iox-poll",
+            Wait::Spin => "iox-spin",
+        }
+    }
+
+    /// Receives what is there, waiting this way up to `timeout`.
+    fn receive<T: hybridnav_bus::Topic>(
+        self,
+        sub: &Subscriber<T>,
+        timeout: Duration,
+        mut f: impl FnMut(&T::Payload),
+    ) -> Result<usize, hybridnav_bus::BusError> {
+        match self {
+            Wait::Poll => sub.drain(|_, x| f(x)),
+            Wait::Event => sub.wait_and_drain(timeout, |_, x| f(x)),
+            Wait::Spin => {
+                let start = Instant::now();
+                while start.elapsed() < SPIN {
+                    let n = sub.drain(|_, x| f(x))?;
+                    if n > 0 {
+                        return Ok(n);
+                    }
+                    std::hint::spin_loop();
+                }
+                sub.wait_and_drain(timeout, |_, x| f(x))
+            }
+        }
+    }
+}
+
+fn echo_iox(ns: &str, wait: Wait) {
     let bus = Bus::open("bench-echo", &cfg(ns)).expect("bus");
     let ping: Subscriber<topic::Telemetry> = bus.subscriber().expect("sub");
     let mut pong = bus.publisher::<topic::Outcome>().expect("pub");
     let mut idle = Instant::now();
     while idle.elapsed() < Duration::from_secs(5) {
         let mut seqs = Vec::new();
-        if poll {
-            let _ = ping.drain(|_, t| seqs.push(t.seq));
-        } else {
-            let _ = ping.wait_and_drain(Duration::from_millis(100), |_, t| seqs.push(t.seq));
-        }
+        let _ = wait.receive(&ping, Duration::from_millis(100), |t| seqs.push(t.seq));
         for s in seqs {
             let _ = pong.publish(&BusOutcome { advice_id: s, ..BusOutcome::default() }, 0);
             idle = Instant::now();
@@ -80,12 +128,12 @@ fn report(name: &str, h: &Histogram<u64>) {
     );
 }
 
-fn iox(child_cpu: usize, poll: bool) -> Histogram<u64> {
-    let ns = format!("bench-hop-{}-{child_cpu}-{poll}", std::process::id());
+fn iox(child_cpu: usize, wait: Wait) -> Histogram<u64> {
+    let ns = format!("bench-hop-{}-{child_cpu}-{}", std::process::id(), wait.role());
     let bus = Bus::open("bench-parent", &cfg(&ns)).expect("bus");
     let pong: Subscriber<topic::Outcome> = bus.subscriber().expect("sub");
     let mut ping = bus.publisher::<topic::Telemetry>().expect("pub");
-    let mut child = spawn(if poll { "iox-poll" } else { "iox-echo" }, &ns, child_cpu);
+    let mut child = spawn(wait.role(), &ns, child_cpu);
     let mut h = Histogram::<u64>::new(3).expect("hist");
     let mut seq = 0u32;
     let deadline = Instant::now() + Duration::from_secs(10);
@@ -104,11 +152,7 @@ fn iox(child_cpu: usize, poll: bool) -> Histogram<u64> {
         let mut got = false;
         let start = Instant::now();
         while !got && start.elapsed() < Duration::from_secs(1) {
-            let r = if poll {
-                pong.drain(|_, o| got |= o.advice_id == seq)
-            } else {
-                pong.wait_and_drain(Duration::from_secs(1), |_, o| got |= o.advice_id == seq)
-            };
+            let r = wait.receive(&pong, Duration::from_secs(1), |o| got |= o.advice_id == seq);
             if r.is_err() {
                 break;
             }
@@ -156,8 +200,9 @@ fn main() {
         pin(cpu);
     }
     match std::env::var("HYBRIDNAV_BENCH_ROLE").as_deref() {
-        Ok("iox-echo") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), false),
-        Ok("iox-poll") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), true),
+        Ok("iox-echo") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Event),
+        Ok("iox-poll") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Poll),
+        Ok("iox-spin") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Spin),
         Ok("uds-echo") => return echo_uds(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default()),
         _ => {}
     }
@@ -169,11 +214,15 @@ fn main() {
     let rounds = if hybridnav_benches::measuring() { 2 } else { 1 };
     for round in 1..=rounds {
         for (cpu, place) in placements {
-            report(&format!("iceoryx2 event-driven, {place} ({round})"), &iox(*cpu, false));
+            report(&format!("iceoryx2 event-driven, {place} ({round})"), &iox(*cpu, Wait::Event));
+            report(
+                &format!("iceoryx2 spin {} us, then event, {place} ({round})", SPIN.as_micros()),
+                &iox(*cpu, Wait::Spin),
+            );
             report(&format!("unix stream socket, {place} ({round})"), &uds(*cpu));
             if *cpu == 1 {
                 // Busy polling needs a core per side; the services never poll.
-                report(&format!("iceoryx2 busy polling, {place} ({round})"), &iox(*cpu, true));
+                report(&format!("iceoryx2 busy polling, {place} ({round})"), &iox(*cpu, Wait::Poll));
             }
         }
     }
