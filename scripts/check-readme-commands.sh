@@ -7,7 +7,9 @@
 # checkout's target/: cargo records sources relative to the workspace, so it
 # would take the clone's test binaries as up to date here, with the clone's
 # path baked into them by env!("CARGO_MANIFEST_DIR") — they then fail once the
-# clone is gone. Set FULL=1 to run `make test` and `make bench` whole;
+# clone is gone. `make flash` is the one README command left out: it needs a
+# board on USB (its build half is `make firmware`). Set FULL=1 to run `make
+# test` and `make bench` whole;
 # READMECHECK_DIR moves the clone and its target (default
 # ${TMPDIR:-/tmp}/hybridnav-readme-check).
 #

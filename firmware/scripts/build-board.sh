@@ -121,6 +121,18 @@ else
 fi
 [[ "$flash" -gt 0 ]] || { echo "build-board: could not read section sizes of $elf" >&2; exit 1; }
 
+# The defmt log: probe-rs decodes it with the ELF's table of log sites (one
+# symbol each in .defmt); without the boot line a board would flash and say nothing.
+if command -v readelf >/dev/null; then
+    symbols=$(readelf -sW "$elf")
+    sites=$(grep -c '"tag":"defmt_' <<<"$symbols" || true)
+    if ! grep -q '"data":"hybridnav board-wb55, firmware' <<<"$symbols"; then
+        echo "build-board: the ELF's defmt table lacks the boot line (DEFMT_LOG above info, or defmt.x not linked)" >&2
+        exit 1
+    fi
+    echo "defmt: $sites log sites in the ELF's table, the boot line among them"
+fi
+
 pct() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1f", 100 * a / b }'; }
 echo "elf=$elf"
 echo "flash: $flash bytes = $(pct "$flash" "$flash_total")% of 1 MB ($(pct "$flash" "$flash_app")% of the 768 KB application region)"

@@ -37,12 +37,23 @@
 //!
 //! Counters the heartbeat cannot carry (it only knows the core's own) are in
 //! [`COUNTERS`], for a debugger.
+//!
+//! ## Logging
+//!
+//! defmt over RTT (`defmt-rtt`): `make flash` (probe-rs) prints it. At boot the
+//! firmware version, the policy and each sensor's init; then once a second the
+//! board and link counters with the last readings and duties; errors (a failed
+//! sensor read streak, a panic) at `error`. The level is chosen at build time
+//! with `DEFMT_LOG` (default `info`, `.cargo/config.toml`). Logging costs the
+//! loop nothing it waits on: RTT writes into a RAM ring the probe drains, and
+//! drops what does not fit when no probe reads.
 #![no_std]
 #![no_main]
 
 mod board;
 
 use core::sync::atomic::{AtomicU32, Ordering::Relaxed};
+use defmt_rtt as _;
 use embassy_executor::Spawner;
 use embassy_stm32::mode::Async;
 use embassy_stm32::usart::{RingBufferedUartRx, UartTx};
@@ -112,11 +123,51 @@ fn us(d: Duration) -> u32 {
     d.as_micros().min(u64::from(u32::MAX)) as u32
 }
 
+defmt::timestamp!("{=u64:us}", embassy_time::Instant::now().as_micros());
+
 #[panic_handler]
-fn panic(_: &core::panic::PanicInfo) -> ! {
+fn panic(info: &core::panic::PanicInfo) -> ! {
+    // Motors off first; only then say why.
     cortex_m::interrupt::disable();
     board::stby_low_after_panic();
+    // The location only: formatting the message would link core::fmt's float
+    // formatting (~40 KB of flash) into a binary that otherwise has none.
+    match info.location() {
+        Some(l) => defmt::error!("panic at {=str}:{=u32}, motors off", l.file(), l.line()),
+        None => defmt::error!("panic, motors off"),
+    }
     board::halt()
+}
+
+/// Once a second: the board's counters, the core's, the last readings and duties.
+fn log_status(ctl: &Controller, tof: &[Reading; 3], duty: (f32, f32)) {
+    let c = &COUNTERS;
+    let k = ctl.counters();
+    let mm = |r: &Reading| r.unwrap_or(0);
+    defmt::info!(
+        "steps={=u32} overruns={=u32} safe_stops={=u32} tx_dropped={=u32} rx_dropped={=u32} max_step={=u32}us max_sensor_to_motor={=u32}us",
+        c.steps.load(Relaxed),
+        c.overruns.load(Relaxed),
+        c.safe_stops.load(Relaxed),
+        c.tx_frames_dropped.load(Relaxed),
+        c.rx_bytes_dropped.load(Relaxed),
+        c.max_step_us.load(Relaxed),
+        c.max_sensor_to_motor_us.load(Relaxed)
+    );
+    defmt::info!(
+        "tof mm front={=u16} left={=u16} right={=u16} (faults {=u32}) duty left={=f32} right={=f32}; link rx_frames={=u32} rx_errors={=u32} advice applied={=u32} refused={=u32} ignored={=u32}",
+        mm(&tof[0]),
+        mm(&tof[1]),
+        mm(&tof[2]),
+        k.sensor_faults,
+        duty.0,
+        duty.1,
+        k.rx_frames,
+        k.rx_errors,
+        k.advice_applied,
+        k.advice_refused,
+        k.advice_ignored
+    );
 }
 
 /// Maps a driver result to the core's reading.
@@ -206,13 +257,14 @@ async fn control_loop(
         let commanded = ctl.command(&readings, t0.as_micros());
         let overrun = Instant::now() > slot_end;
         let safe_stop = commanded.events().safe_stop;
+        let duty = (commanded.motor.left, commanded.motor.right);
         let motor = if safe_stop || overrun {
             if safe_stop {
                 bump(&COUNTERS.safe_stops);
             }
             motors.standby()
         } else {
-            motors.drive(commanded.motor.left, commanded.motor.right)
+            motors.drive(duty.0, duty.1)
         };
         if motor.is_err() {
             bump(&COUNTERS.motor_errors);
@@ -225,6 +277,9 @@ async fn control_loop(
             ctl.receive(&rx[..n]);
         }
         COUNTERS.max_step_us.fetch_max(us(t0.elapsed()), Relaxed);
+        if COUNTERS.steps.load(Relaxed).is_multiple_of(100) {
+            log_status(ctl, &readings.tof, duty);
+        }
         watchdog.pet();
         if overrun {
             // A fresh slot instead of a burst of catch-up steps; still wait for it,
@@ -245,21 +300,38 @@ async fn main(spawner: Spawner) {
     let _ = b.motors.standby();
 
     // Sensors: blocking, before the watchdog starts (calibration takes tens of ms).
+    let v = hybridnav_protocol::FIRMWARE_VERSION;
+    defmt::info!("hybridnav board-wb55, firmware {=u8}.{=u8}.{=u8}: motors in standby", v.major, v.minor, v.patch);
     let init = b.tof.init(&mut embassy_time::Delay);
     for (i, r) in init.iter().enumerate() {
         if r.is_err() {
             COUNTERS.sensor_init_failed.fetch_or(1 << i, Relaxed);
+            defmt::error!("tof[{=usize}] ({=str}): init failed", i, ["front", "left", "right"][i]);
+        } else {
+            defmt::info!("tof[{=usize}] ({=str}): ready", i, ["front", "left", "right"][i]);
         }
     }
 
     // The seed first: a network (8 KiB of weights in RAM) held across an
     // `.await` would be stored in the task's state as well as in the controller.
     let seed = seed(&mut b.rng).await;
-    let policy = match Mlp::from_blob(DEFAULT_BLOB) {
-        Ok(mlp) if b.use_dqn => PolicyKind::Dqn(mlp),
-        _ => PolicyKind::QLearning,
+    // In a block: a local `policy` would keep its 8 KiB in the task's state
+    // for the whole loop, moved-from or not.
+    let mut ctl = {
+        let policy = match Mlp::from_blob(DEFAULT_BLOB) {
+            Ok(mlp) if b.use_dqn => PolicyKind::Dqn(mlp),
+            _ => PolicyKind::QLearning,
+        };
+        match &policy {
+            PolicyKind::Dqn(m) => {
+                defmt::info!("policy: DQN {=str} (trained: {=bool}), SW1 held at reset", m.name(), m.trained())
+            }
+            PolicyKind::QLearning => {
+                defmt::info!("policy: Q-learning from an empty table, epsilon {=f32}", board::EPSILON)
+            }
+        }
+        Controller::new(ControllerConfig::default(), policy, seed)
     };
-    let mut ctl = Controller::new(ControllerConfig::default(), policy, seed);
     ctl.set_epsilon(board::EPSILON);
 
     // A task that cannot be spawned leaves the loop without its link to the Pi;
