@@ -22,8 +22,6 @@ use hybridnav_protocol::{Action, Advice, MAX_ADVICE_ACTIONS, QAdjust};
 /// Why an advice was not applied.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Rejection {
-    /// Its trigger id was never sent, or is too old.
-    UnknownTrigger,
     /// A number is NaN/infinite, a state id out of range, or it asks nothing.
     Invalid,
 }
@@ -129,7 +127,9 @@ pub struct ActiveAdvice {
     pub trigger_id: u32,
     actions: Vec<Action, MAX_ADVICE_ACTIONS>,
     started_step: u64,
-    hold_steps: u64,
+    /// Steps each action is held; u32, so that the Cortex-M4 divides by it in
+    /// hardware (a u64 division is a library call).
+    hold_steps: u32,
     active_steps: u64,
     tail_steps: u64,
     /// Mean agent reward before it was applied.
@@ -151,7 +151,7 @@ impl ActiveAdvice {
             trigger_id: v.trigger_id,
             actions: v.actions.clone(),
             started_step: now_step,
-            hold_steps: u64::from(hold_steps),
+            hold_steps,
             active_steps: u64::from(hold_steps) * u64::from(n),
             tail_steps: u64::from(u32::from(tail_ms).div_ceil(10)),
             reward_before,
@@ -166,13 +166,8 @@ impl ActiveAdvice {
         if k >= self.active_steps {
             return None;
         }
-        // In u32 where it fits (it always does: k < active_steps, a TTL in
-        // steps): the Cortex-M4 divides 32 bits in hardware, 64 in a library call.
-        let i = match (u32::try_from(k), u32::try_from(self.hold_steps)) {
-            (Ok(k), Ok(h)) if h > 0 => (k / h) as usize,
-            _ => (k / self.hold_steps) as usize,
-        };
-        self.actions.get(i).copied()
+        // k < active_steps = hold_steps × actions, a u16 TTL in 10 ms steps: it fits u32.
+        self.actions.get((k as u32 / self.hold_steps) as usize).copied()
     }
 
     /// The phase at `step`.

@@ -269,17 +269,17 @@ struct Later {
     /// The decision function's density window takes these bands.
     bands: Option<[Band; 3]>,
     /// An agent step closed: its bookkeeping and the decision function's sample.
-    agent: Option<AgentLater>,
+    agent: Option<(Closed, AgentSample)>,
     /// The DQN's outputs are reported for these inputs (an advice chose the action).
     inference: Option<[f32; DQN_INPUTS]>,
 }
 
-/// The deferred half of closing an agent step.
-struct AgentLater {
+/// An agent step's reward, Q update and whether one was running: what
+/// [`Controller::learn`] leaves to [`Controller::account`].
+struct Closed {
     r: f32,
     td: Option<f32>,
     had_prev: bool,
-    sample: AgentSample,
 }
 
 impl<'c> Commanded<'c> {
@@ -562,12 +562,12 @@ impl Controller {
         } else {
             msg
         };
-        let ok = self.push_frame(&msg);
-        self.sent(&msg, ok, ev);
+        self.emit(&msg, ev);
     }
 
-    /// Bookkeeping of a frame [`Self::send`] encoded (`ok`) or could not.
-    fn sent(&mut self, msg: &Message, ok: bool, ev: &mut StepEvents) {
+    /// Encodes a Hello or an Outcome of [`Self::send`], with its bookkeeping.
+    fn emit(&mut self, msg: &Message, ev: &mut StepEvents) {
+        let ok = self.push_frame(msg);
         match msg {
             Message::Hello(_) => self.hello_sent = ok,
             Message::Outcome(_) => ev.outcome |= ok,
@@ -579,8 +579,7 @@ impl Controller {
     fn flush_early(&mut self, ev: &mut StepEvents) {
         self.deferring = false;
         while let Some(msg) = self.early.pop_front() {
-            let ok = self.push_frame(&msg);
-            self.sent(&msg, ok, ev);
+            self.emit(&msg, ev);
         }
     }
 
@@ -747,25 +746,29 @@ impl Controller {
 
     /// Closes the running agent step with reward `r` (Q update, bookkeeping).
     fn close_agent_step(&mut self, r: f32, next: Option<u8>) {
-        let had_prev = self.prev.is_some();
-        let td = self.learn(r, next);
-        self.account(r, td, had_prev);
-        self.acc_reward = 0.0;
+        let closed = self.learn(r, next);
+        self.account(closed);
     }
 
-    /// The Q update of the running agent step (Q-learning, learning on);
-    /// returns its TD error.
-    fn learn(&mut self, r: f32, next: Option<u8>) -> Option<f32> {
-        let (Some((ps, pa)), PolicyKind::QLearning, true) = (self.prev, &self.policy, self.cfg.learning.learn) else {
-            return None;
+    /// The first half of closing the running agent step with reward `r`: the
+    /// Q update (Q-learning, learning on) and a fresh reward sum. What
+    /// [`Self::account`] needs for the rest.
+    fn learn(&mut self, r: f32, next: Option<u8>) -> Closed {
+        let td = match (self.prev, &self.policy, self.cfg.learning.learn) {
+            (Some((ps, pa)), PolicyKind::QLearning, true) => {
+                let alpha = self.alpha();
+                Some(self.table.update(ps, pa, r, next, alpha, self.cfg.learning.gamma).td_error)
+            }
+            _ => None,
         };
-        let alpha = self.alpha();
-        Some(self.table.update(ps, pa, r, next, alpha, self.cfg.learning.gamma).td_error)
+        self.acc_reward = 0.0;
+        Closed { r, td, had_prev: self.prev.is_some() }
     }
 
     /// The bookkeeping of a closed agent step: the TD statistics, the
     /// episode's return, the advice's reward, the recent rewards.
-    fn account(&mut self, r: f32, td: Option<f32>, had_prev: bool) {
+    fn account(&mut self, c: Closed) {
+        let Closed { r, td, had_prev } = c;
         if let Some(td) = td {
             self.decision.observe_td(td);
         }
@@ -788,9 +791,10 @@ impl Controller {
         if let Some(bands) = later.bands {
             self.decision.observe_step(bands);
         }
-        if let Some(a) = later.agent {
-            self.account(a.r, a.td, a.had_prev);
-            self.decision.observe_agent_step(a.sample, a.r);
+        if let Some((closed, sample)) = later.agent {
+            let r = closed.r;
+            self.account(closed);
+            self.decision.observe_agent_step(sample, r);
         }
         if let (Some(x), PolicyKind::Dqn(mlp)) = (later.inference, &self.policy) {
             self.q_row = mlp.forward_in(&x, &mut self.dqn_scratch);
@@ -903,9 +907,7 @@ impl Controller {
             || advised != self.last_advised;
         if due {
             let r = self.acc_reward;
-            let had_prev = self.prev.is_some();
-            let td = self.learn(r, Some(state.id()));
-            self.acc_reward = 0.0;
+            let closed = self.learn(r, Some(state.id()));
             let (local, explored) = match advised {
                 // The advice drives: the network's outputs are only reported, so
                 // they are computed after the motor command.
@@ -921,12 +923,7 @@ impl Controller {
             let low_q =
                 matches!(self.policy, PolicyKind::QLearning) && self.table.best(state.id()).1 < self.cfg.decision.q_low;
             let goal_mm = goal_m.map(|g| (g * 1000.0).clamp(0.0, u32::MAX as f32) as u32);
-            later.agent = Some(AgentLater {
-                r,
-                td,
-                had_prev,
-                sample: AgentSample { state: state.id(), action: chosen, goal_mm, low_q },
-            });
+            later.agent = Some((closed, AgentSample { state: state.id(), action: chosen, goal_mm, low_q }));
             self.prev = Some((state.id(), chosen));
             self.steps_since_decision = 0;
         }

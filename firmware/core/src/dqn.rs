@@ -1,5 +1,5 @@
 //! DQN inference: a small f32 MLP (the Cortex-M4F has a single-precision FPU)
-//! read in place from a versioned, CRC-checked weight blob. Training happens off
+//! loaded from a versioned, CRC-checked weight blob. Training happens off
 //! the board (paper §3.2); the MCU only runs the forward pass.
 //!
 //! ## Inputs

@@ -204,6 +204,11 @@ impl Path {
     pub const fn is_receive(self) -> bool {
         matches!(self, Path::RxFrames | Path::RxGarbage | Path::RxPartial)
     }
+
+    /// Whether this is a step (measured in two halves, see [`Probe`]).
+    pub const fn is_step(self) -> bool {
+        !self.is_receive() && !matches!(self, Path::EndEpisode)
+    }
 }
 
 /// Brackets the measured calls of [`run`]. A step is measured in its two

@@ -110,13 +110,20 @@ fn a_collision_is_a_terminal_penalty_and_decays_epsilon() {
     assert_eq!(c.episode(), 1);
 }
 
-#[test]
-fn the_two_halves_of_a_step_send_what_step_sends_even_when_the_second_never_comes() {
+/// A controller that has just received an advised Forward for its
+/// HighRiskAvoidance trigger, the front reading close (the shield refuses it
+/// in the next step): the controller, the trigger id, its time, the readings.
+fn advised_forward_at_a_close_front() -> (Controller, u32, u64, Readings) {
     let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
     let close_front = [60, 2000, 2000];
     let (id, t) = run_until_trigger(&mut c, close_front, 0);
     c.receive(&advice_for(id, &[Action::Forward], 500));
-    let r = readings(close_front, 5.0);
+    (c, id, t, readings(close_front, 5.0))
+}
+
+#[test]
+fn the_two_halves_of_a_step_send_what_step_sends_even_when_the_second_never_comes() {
+    let (c, id, t, r) = advised_forward_at_a_close_front();
     let mut whole = c.clone();
     let step_frames = whole.step(&r, t + 10_000).frames.to_vec();
     // The refusal's outcome is queued before the motor command, encoded after it.
@@ -136,11 +143,8 @@ fn the_two_halves_of_a_step_send_what_step_sends_even_when_the_second_never_come
 
 #[test]
 fn the_shield_refuses_an_advised_forward_when_the_front_reads_close() {
-    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 5);
-    let close_front = [60, 2000, 2000];
-    let (id, t) = run_until_trigger(&mut c, close_front, 0);
-    c.receive(&advice_for(id, &[Action::Forward], 500));
-    let out = c.step(&readings(close_front, 5.0), t + 10_000);
+    let (mut c, id, t, r) = advised_forward_at_a_close_front();
+    let out = c.step(&r, t + 10_000);
     assert!(out.events.shield_refused);
     assert_eq!(out.events.advice_applied, Some(100 + id));
     let o = outcomes(&decode(out.frames));

@@ -64,8 +64,7 @@ fn every_path_is_measured() {
         assert!(c.paths[p.index()] > 0, "{} never measured", p.name());
     }
     assert!(c.paths[Path::AgentDqn.index()] > 0);
-    let steps: u32 =
-        Path::ALL.iter().filter(|p| !p.is_receive() && **p != Path::EndEpisode).map(|p| c.paths[p.index()]).sum();
+    let steps: u32 = Path::ALL.iter().filter(|p| p.is_step()).map(|p| c.paths[p.index()]).sum();
     assert_eq!(steps, r.steps);
     // Every step's sensor-to-motor half was measured on its own.
     assert_eq!(c.motor_halves, r.steps);

@@ -236,7 +236,7 @@ impl Probe for Counter {
 
     fn record(&mut self, path: Path) {
         // A step is its two halves: the motor half measured before, this one.
-        let n = if path.is_receive() || path == Path::EndEpisode {
+        let n = if !path.is_step() {
             self.last
         } else {
             let motor = core::mem::take(&mut self.pending_motor);
@@ -476,17 +476,13 @@ fn main() -> ! {
             estimate_us(max)
         );
         let m = c.motor_max[path.index()];
-        if path.is_receive() || path == Path::EndEpisode {
-            let _ = writeln!(out);
-        } else {
+        if path.is_step() {
             let _ = writeln!(out, " {:>9} {:>9.1}", m, estimate_us(m));
+        } else {
+            let _ = writeln!(out);
         }
     }
-    if let Some(p) = Path::ALL
-        .iter()
-        .filter(|p| !p.is_receive() && **p != Path::EndEpisode)
-        .max_by_key(|p| worst_per_path[p.index()])
-    {
+    if let Some(p) = Path::ALL.iter().filter(|p| p.is_step()).max_by_key(|p| worst_per_path[p.index()]) {
         let w = worst_per_path[p.index()];
         let _ = writeln!(out, "worst step alone: {w} instructions, {} ({:.1} us)", p.name(), estimate_us(w));
     }

@@ -296,7 +296,7 @@ fn outcome_name(o: Outcome) -> &'static str {
     }
 }
 
-/// Loads a DQN blob file for the rest of the process (the controller borrows it).
+/// The DQN blob: the shipped one, or a file's bytes.
 fn load_blob(path: Option<&Path>) -> anyhow::Result<std::borrow::Cow<'static, [u8]>> {
     match path {
         None => Ok(DEFAULT_BLOB.into()),

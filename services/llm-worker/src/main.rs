@@ -216,6 +216,21 @@ fn publish(p: &mut Publisher<topic::Advice>, job: &Job, d: &Decision, stats: &St
     );
 }
 
+/// Publishes a job's decision; counts a request whose trigger did not decode
+/// (no decision) instead. Returns whether there was one.
+fn answer(p: &mut Publisher<topic::Advice>, job: &Job, d: Option<Decision>, stats: &Stats) -> bool {
+    match d {
+        Some(d) => {
+            publish(p, job, &d, stats);
+            true
+        }
+        None => {
+            stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+            false
+        }
+    }
+}
+
 /// The inference thread: pops jobs by priority, decides, publishes; warms
 /// prefixes while idle.
 fn inference(
@@ -273,12 +288,8 @@ fn inference(
             stats.late.fetch_add(1, Ordering::Relaxed);
             continue;
         }
-        match d {
-            Some(d) => publish(&mut advice, &job, &d, &stats),
-            None => {
-                stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-                warn!("prompt request with a malformed trigger dropped");
-            }
+        if !answer(&mut advice, &job, d, &stats) {
+            warn!("prompt request with a malformed trigger dropped");
         }
     }
     Ok(())
@@ -329,18 +340,11 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         }
         if let Some(job) = queue.take_overdue(margin) {
             let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-            if let Some(d) = worker::overdue(&job.req, &cfg.llm, id) {
-                publish(&mut advice, &job, &d, &stats);
-            }
+            answer(&mut advice, &job, worker::overdue(&job.req, &cfg.llm, id), &stats);
         }
         for job in queue.take_expired(margin) {
             let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-            match decide(None, &job.req, &cfg.llm, id) {
-                Some(d) => publish(&mut advice, &job, &d, &stats),
-                None => {
-                    stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-                }
-            }
+            answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
         }
         match prompts.drain() {
             Ok(reqs) => {
@@ -351,12 +355,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                     if worker::deadline_of(&job.req, margin).is_none() {
                         // Already too late: the fallback answers now, the queue never sees it.
                         let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
-                        match decide(None, &job.req, &cfg.llm, id) {
-                            Some(d) => publish(&mut advice, &job, &d, &stats),
-                            None => {
-                                stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-                            }
-                        }
+                        answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
                         continue;
                     }
                     if anytime(&cfg.llm, &job.req) {
