@@ -338,6 +338,12 @@ pub struct Controller {
     early: Deque<Message, EARLY_FRAMES>,
     /// Whether frames are being queued (between `command` and `finish`).
     deferring: bool,
+    /// The advice applied in this step still needs its `reward_before`
+    /// (filled in after the motor command, `settle_reward_before`).
+    reward_before_due: bool,
+    /// The shield refused the advice being followed in this step: it ends,
+    /// refused, after the motor command (`settle`).
+    refused_due: bool,
     // episode and timing
     steps: u64,
     episode: u32,
@@ -391,6 +397,8 @@ impl Controller {
             out: Vec::new(),
             early: Deque::new(),
             deferring: false,
+            reward_before_due: false,
+            refused_due: false,
             steps: 0,
             episode: 0,
             episode_step: 0,
@@ -624,8 +632,14 @@ impl Controller {
         if n == 0 {
             return 0.0;
         }
-        let skip = self.recent_rewards.len() - n;
-        self.recent_rewards.iter().skip(skip).sum::<f32>() / n as f32
+        // The last `n`, oldest first, summed in that order, through the ring's two
+        // slices: `Deque::iter().skip()` walks the ring one index at a time, which
+        // cost ~470 instructions on the motor path (docs/firmware-qemu.md).
+        let (older, newer) = self.recent_rewards.as_slices();
+        let from_newer = n.min(newer.len());
+        let from_older = n - from_newer;
+        let window = older[older.len() - from_older..].iter().chain(&newer[newer.len() - from_newer..]);
+        window.sum::<f32>() / n as f32
     }
 
     fn finish_advice(&mut self, refused: bool, now_us: u64, ev: &mut StepEvents) {
@@ -700,6 +714,8 @@ impl Controller {
     /// Applies a validated advice: it replaces the one being followed (which is
     /// measured now), adjusts the table, lends parameters for its TTL.
     fn apply(&mut self, v: ValidAdvice, provisional: bool, round: u8, now_us: u64, ev: &mut StepEvents) {
+        // A second advice in one step replaces the first: the first's Outcome needs its figure now.
+        self.settle_reward_before();
         self.finish_advice(false, now_us, ev);
         for q in &v.q_adjust {
             let cur = self.table.get(q.state, q.action);
@@ -718,7 +734,9 @@ impl Controller {
             }
         }
         self.horizon_advice(v.trigger_id, v.advice_id);
-        self.advice = Some(ActiveAdvice::start(&v, self.steps, self.cfg.advice.tail_ms, self.mean_recent_reward()));
+        // Its `reward_before` is filled in after the motor command (`settle_reward_before`).
+        self.advice = Some(ActiveAdvice::start(&v, self.steps, self.cfg.advice.tail_ms, 0.0));
+        self.reward_before_due = true;
         self.counters.advice_applied = self.counters.advice_applied.wrapping_add(1);
         ev.advice_applied = Some(v.advice_id);
         self.provisional = provisional.then_some((v, round));
@@ -787,7 +805,8 @@ impl Controller {
 
     /// The work of the first half that the motor command does not need, in the
     /// order the first half would have done it.
-    fn catch_up(&mut self, later: Later) {
+    fn catch_up(&mut self, later: Later, now_us: u64, ev: &mut StepEvents) {
+        self.settle(now_us, ev);
         if let Some(bands) = later.bands {
             self.decision.observe_step(bands);
         }
@@ -798,6 +817,29 @@ impl Controller {
         }
         if let (Some(x), PolicyKind::Dqn(mlp)) = (later.inference, &self.policy) {
             self.q_row = mlp.forward_in(&x, &mut self.dqn_scratch);
+        }
+    }
+
+    /// What the motor path left to be done to the advice, in the order the
+    /// step did it before the split: its `reward_before`, and the Outcome of one
+    /// the shield refused (queued with the step's other early frames). Called
+    /// by `catch_up`, and by `end_episode` when a step's second half never came.
+    fn settle(&mut self, now_us: u64, ev: &mut StepEvents) {
+        self.settle_reward_before();
+        if core::mem::take(&mut self.refused_due) {
+            self.finish_advice(true, now_us, ev);
+        }
+    }
+
+    /// The mean recent reward of the advice applied in this step, when it is
+    /// still missing (`reward_before_due`). The same value as at the advice's
+    /// start: nothing changes the recent rewards between there and `catch_up`.
+    fn settle_reward_before(&mut self) {
+        if core::mem::take(&mut self.reward_before_due) {
+            let m = self.mean_recent_reward();
+            if let Some(a) = self.advice.as_mut() {
+                a.reward_before = m;
+            }
         }
     }
 
@@ -846,7 +888,7 @@ impl Controller {
                 (Action::Stop, MotorCommand::STOP, d, State::new(d, None, &self.cfg.bands))
             }
             Some(d) => {
-                let (action, state) = self.drive(d, readings.goal, now_us, &mut ev, &mut later);
+                let (action, state) = self.drive(d, readings.goal, &mut ev, &mut later);
                 (action, MotorCommand::of(action, self.speed()), d, state)
             }
         };
@@ -858,7 +900,7 @@ impl Controller {
     /// The second half of a step (see [`Commanded::finish`]).
     fn finish_step(&mut self, rest: Rest) -> StepEvents {
         let Rest { mut ev, distances, state, goal, now_us, later } = rest;
-        self.catch_up(later);
+        self.catch_up(later, now_us, &mut ev);
         self.flush_early(&mut ev);
         self.observe_horizons(distances, &mut ev);
         if !ev.safe_stop {
@@ -871,14 +913,7 @@ impl Controller {
         ev
     }
 
-    fn drive(
-        &mut self,
-        d: [u16; 3],
-        goal: Option<GoalFix>,
-        now_us: u64,
-        ev: &mut StepEvents,
-        later: &mut Later,
-    ) -> (Action, State) {
+    fn drive(&mut self, d: [u16; 3], goal: Option<GoalFix>, ev: &mut StepEvents, later: &mut Later) -> (Action, State) {
         let bearing = goal.map(|g| g.bearing_rad).filter(|b| b.is_finite());
         let state = State::new(d, bearing, &self.cfg.bands);
         self.last_state = state.id();
@@ -899,7 +934,9 @@ impl Controller {
         {
             self.counters.advice_refused = self.counters.advice_refused.wrapping_add(1);
             ev.shield_refused = true;
-            self.finish_advice(true, now_us, ev);
+            // Its Outcome is built after the motor command (`settle`): nothing
+            // before then reads the advice.
+            self.refused_due = true;
             advised = None;
         }
         let due = self.prev.is_none()
@@ -1074,7 +1111,8 @@ impl Controller {
             EpisodeEnd::Timeout => 0.0,
         };
         let mut ev = StepEvents::default();
-        // Frames of a step whose `finish` never came.
+        // What a step whose `finish` never came left: its advice's figures, its frames.
+        self.settle(now_us, &mut ev);
         self.flush_early(&mut ev);
         let r = self.acc_reward + terminal;
         // A timeout is not a terminal state of the task: bootstrap from where it stopped.

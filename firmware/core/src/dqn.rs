@@ -202,7 +202,9 @@ impl Mlp {
     /// The forward pass. Every output is `b[o] + w[o][0]·x[0] + w[o][1]·x[1] + …`
     /// summed in that order (never reassociated, never fused), so it is
     /// bit-identical on the host and the MCU and to the blob's reference
-    /// semantics; only the instructions differ by layer width (see [`layer`]).
+    /// semantics (but for the sign of an exact zero where the first layer takes
+    /// a one-hot as a lookup, [`dense_one_hot`]); only the instructions differ by
+    /// layer width (see [`layer`]).
     pub fn forward(&self, input: &[f32; DQN_INPUTS]) -> [f32; N_ACTIONS] {
         self.forward_in(input, &mut Scratch::default())
     }
@@ -212,10 +214,19 @@ impl Mlp {
     /// zeroing 512 bytes of stack (≈ 450 instructions under QEMU).
     pub fn forward_in(&self, input: &[f32; DQN_INPUTS], scratch: &mut Scratch) -> [f32; N_ACTIONS] {
         let [x, y] = &mut scratch.0;
+        // The first layer reads the input where it is, and takes the previous
+        // action's one-hot as a lookup when it is one (see [`dense_one_hot`]).
+        let n1 = self.widths[1];
+        let (w, bias) = self.params[..DQN_INPUTS * n1 + n1].split_at(DQN_INPUTS * n1);
+        match (one_hot(input), self.layers > 1) {
+            (Some(k), true) => dense_one_hot::<true>(w, bias, input, k, &mut x[..n1]),
+            (Some(k), false) => dense_one_hot::<false>(w, bias, input, k, &mut x[..n1]),
+            (None, true) => dense::<DQN_INPUTS, true>(w, bias, input, &mut x[..n1]),
+            (None, false) => dense::<DQN_INPUTS, false>(w, bias, input, &mut x[..n1]),
+        }
         let (mut a, mut b) = (x, y);
-        a[..DQN_INPUTS].copy_from_slice(input);
-        let mut at = 0;
-        for l in 0..self.layers {
+        let mut at = DQN_INPUTS * n1 + n1;
+        for l in 1..self.layers {
             let (n_in, n_out) = (self.widths[l], self.widths[l + 1]);
             let w = &self.params[at..at + n_in * n_out];
             let bias = &self.params[at + n_in * n_out..at + n_in * n_out + n_out];
@@ -288,6 +299,58 @@ fn dense<const N: usize, const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &
             acc += row[i] * xs[i];
         }
         *yo = act::<RELU>(acc);
+    }
+}
+
+/// Inputs before the previous action's one-hot.
+const DENSE_INPUTS: usize = DQN_INPUTS - N_ACTIONS;
+
+/// Which action the last four inputs name, when they are a one-hot (one
+/// exact 1.0, the rest zeros) — as [`dqn_inputs`] always makes them.
+#[inline(always)]
+fn one_hot(x: &[f32; DQN_INPUTS]) -> Option<usize> {
+    let t = &x[DENSE_INPUTS..];
+    match (t[0] == 1.0, t[1] == 1.0, t[2] == 1.0, t[3] == 1.0) {
+        (true, false, false, false) if t[1] == 0.0 && t[2] == 0.0 && t[3] == 0.0 => Some(0),
+        (false, true, false, false) if t[0] == 0.0 && t[2] == 0.0 && t[3] == 0.0 => Some(1),
+        (false, false, true, false) if t[0] == 0.0 && t[1] == 0.0 && t[3] == 0.0 => Some(2),
+        (false, false, false, true) if t[0] == 0.0 && t[1] == 0.0 && t[2] == 0.0 => Some(3),
+        _ => None,
+    }
+}
+
+/// The first layer when the previous action enters as a one-hot: each row's
+/// sum is `b + w[0]·x[0] + … + w[4]·x[4] + w[5 + k]` — four columns become a
+/// lookup instead of four multiply-accumulates (~80 instructions of a forward
+/// pass on the Cortex-M4). The same value as the plain sum: `1·w` is exact and
+/// adding `0·w` leaves a sum unchanged, except that `−0 + +0` gives `+0`, so
+/// an output can differ only in the sign of an exact zero (which neither ReLU,
+/// the next layer's sums nor the argmax can tell apart).
+#[inline(always)]
+fn dense_one_hot<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32; DQN_INPUTS], k: usize, y: &mut [f32]) {
+    let Some((xs, _)) = x.split_first_chunk::<DENSE_INPUTS>() else { return };
+    let (rows, _) = w.as_chunks::<DQN_INPUTS>();
+    let (quads, rest) = rows.as_chunks::<4>();
+    let (b_quads, b_rest) = b.as_chunks::<4>();
+    let (y_quads, y_rest) = y.as_chunks_mut::<4>();
+    let hot = DENSE_INPUTS + k.min(N_ACTIONS - 1);
+    for ((r, bq), yq) in quads.iter().zip(b_quads).zip(y_quads.iter_mut()) {
+        let mut acc = *bq;
+        for i in 0..DENSE_INPUTS {
+            for k in 0..4 {
+                acc[k] += r[k][i] * xs[i];
+            }
+        }
+        for k in 0..4 {
+            yq[k] = act::<RELU>(acc[k] + r[k][hot]);
+        }
+    }
+    for ((row, bo), yo) in rest.iter().zip(b_rest).zip(y_rest.iter_mut()) {
+        let mut acc = *bo;
+        for i in 0..DENSE_INPUTS {
+            acc += row[i] * xs[i];
+        }
+        *yo = act::<RELU>(acc + row[hot]);
     }
 }
 
@@ -489,6 +552,40 @@ mod tests {
                 let want = reference(widths, &params, &x).map(f32::to_bits);
                 assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?}");
                 assert_eq!(mlp.forward(&x).map(f32::to_bits), want, "{widths:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_previous_action_as_a_lookup_gives_the_plain_sums() {
+        // What the controller feeds (`dqn_inputs`: a one-hot tail), for every
+        // previous action, against the plain definition; and tails that are not
+        // a one-hot (two ones, a one and a half, no one) take the plain kernel.
+        let shapes: [&[usize]; 4] = [&[9, 16, 16, 4], &[9, 8, 4], &[9, 4], &[9, 13, 7, 4]];
+        let tails: [[f32; N_ACTIONS]; 3] = [[1.0, 1.0, 0.0, 0.0], [0.0, 1.0, 0.5, 0.0], [0.0; N_ACTIONS]];
+        let mut rng = oorandom::Rand32::new(12);
+        let mut scratch = Scratch::default();
+        let mut buf = std::vec![0u8; 64 * 1024];
+        for widths in shapes {
+            let params: std::vec::Vec<f32> = (0..params_of(widths)).map(|_| rng.rand_float() * 2.0 - 1.0).collect();
+            let n = write_blob("k", widths, &params, 0, &mut buf).unwrap();
+            let mlp = Mlp::from_blob(&buf[..n]).unwrap();
+            for _ in 0..20 {
+                let d = core::array::from_fn(|_| rng.rand_range(0..2500) as u16);
+                let bearing = rng.rand_float() * 6.0 - 3.0;
+                for prev in Action::ALL {
+                    let x = dqn_inputs(d, 2000, Some(bearing), prev);
+                    assert_eq!(one_hot(&x), Some(prev.index()));
+                    let want = reference(widths, &params, &x).map(f32::to_bits);
+                    assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?} {prev:?}");
+                }
+                for tail in tails {
+                    let mut x = dqn_inputs(d, 2000, Some(bearing), Action::Stop);
+                    x[DENSE_INPUTS..].copy_from_slice(&tail);
+                    assert_eq!(one_hot(&x), None);
+                    let want = reference(widths, &params, &x).map(f32::to_bits);
+                    assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?} {tail:?}");
+                }
             }
         }
     }

@@ -454,3 +454,44 @@ fn an_episode_end_closes_every_horizon_with_its_end_and_terminal_reward() {
     assert!(h.reward < -10.0, "{}", h.reward);
     assert!(!hybridnav_firmware::horizon::label(h, &Default::default()));
 }
+
+/// The `reward_before` of the advice in an Outcome (the mean recent reward when
+/// it was applied) of every Outcome over `steps` steps and the episode's end.
+fn reward_before_of(c: &mut Controller, msgs: &[u8], t: u64, steps: u64) -> Vec<(u32, f32)> {
+    let mut seen: Vec<(u32, f32)> = Vec::new();
+    let mut collect = |frames: &[u8]| {
+        seen.extend(outcomes(&decode(frames)).iter().map(|o| (o.advice_id, o.reward_before)));
+    };
+    c.receive(msgs);
+    for k in 1..=steps {
+        collect(c.step(&readings(OPEN, 5.0), t + k * 10_000).frames);
+    }
+    collect(c.end_episode(EpisodeEnd::Timeout, t + (steps + 1) * 10_000));
+    seen
+}
+
+#[test]
+fn an_advice_replaced_in_the_step_that_applied_it_reports_the_reward_before_it() {
+    let mut c = Controller::new(only(Some(Situation::HighRiskAvoidance)), PolicyKind::QLearning, 4);
+    c.set_epsilon(0.0);
+    // Rewards to average: progress toward the goal, then a critical reading.
+    for k in 0..60u64 {
+        c.step(&readings(OPEN, 5.0 - k as f32 * 0.003), k * 10_000);
+    }
+    let (id, t) = run_until_trigger(&mut c, [2000, 60, 2000], 600_000);
+    // One advice alone: its figure, taken where it starts, arrives with its Outcome.
+    let mut alone = c.clone();
+    let first = wire(&Message::Advice(advice_msg(7, id, AdviceSource::Llm, &[Action::Right], 100)));
+    let one = reward_before_of(&mut alone, &first, t, 30);
+    assert_eq!(one.len(), 1, "{one:?}");
+    assert!(one[0].1 != 0.0, "the recent rewards are not zero: {one:?}");
+    // Two in one step: the second replaces the first at once; the first's
+    // Outcome still carries the mean of the rewards before it, not a placeholder.
+    let mut both = first.clone();
+    both.extend(wire(&Message::Advice(advice_msg(8, id, AdviceSource::Llm, &[Action::Left], 100))));
+    let two = reward_before_of(&mut c, &both, t, 30);
+    assert_eq!(two.len(), 2, "{two:?}");
+    assert_eq!(two[0].0, 7);
+    assert_eq!(two[0].1.to_bits(), one[0].1.to_bits(), "{two:?} vs {one:?}");
+    assert_eq!(two[1].1.to_bits(), one[0].1.to_bits(), "{two:?} vs {one:?}");
+}

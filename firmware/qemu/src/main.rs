@@ -54,13 +54,12 @@ pub const CPI_BOUND: u64 = 3;
 /// The sensor-to-motor budget of one step, µs (DESIGN.md §5).
 pub const BUDGET_US: u64 = 2_000;
 /// The share of [`BUDGET_US`] the sensor-to-motor path should stay within
-/// (issue 11's target). Not met yet by the DQN paths: the report names them.
+/// (issue 11's target); the report names every path over it.
 pub const MOTOR_TARGET: f64 = 0.05;
 /// The share of [`BUDGET_US`] the worst sensor-to-motor path may use before
-/// the run fails: the measured worst (0.057, a DQN inference in the step that
-/// applies an advice) with a little room, so that a regression fails while the
-/// target is not met (docs/firmware-qemu.md).
-pub const MOTOR_LIMIT: f64 = 0.065;
+/// the run fails: the target itself, met since 2026-12-17 (0.049, a DQN
+/// inference; docs/firmware-qemu.md).
+pub const MOTOR_LIMIT: f64 = MOTOR_TARGET;
 /// The control period, µs.
 pub const PERIOD_US: u64 = 10_000;
 /// The share of [`PERIOD_US`] the worst whole tick may use.
