@@ -10,10 +10,13 @@
 //!
 //! A third iceoryx2 variant spins for a bounded time (`SPIN`) polling for the
 //! sample before it blocks on the listener: issue 11's "short bounded spin".
+//! A fourth runs the same bus code on [`SemaphoreSvc`] (the listener woken by
+//! a semaphore in shared memory instead of a Unix datagram socket; it cannot
+//! join a WaitSet, see hybridnav_bus::semaphore).
 //!
 //! Run: `cargo bench -p hybridnav-benches --bench bus_hop` (`make bench`).
 use hdrhistogram::Histogram;
-use hybridnav_bus::{Bus, BusOutcome, BusTelemetry, Subscriber, topic};
+use hybridnav_bus::{Bus, BusOutcome, BusService, BusTelemetry, SemaphoreSvc, Subscriber, Svc, topic};
 use hybridnav_config::BusConfig;
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -45,6 +48,8 @@ fn spawn(role: &str, arg: &str, cpu: usize) -> Child {
 enum Wait {
     /// Block on the listener (what the services do).
     Event,
+    /// Block on the listener of [`SemaphoreSvc`].
+    Semaphore,
     /// Poll without ever blocking.
     Poll,
     /// Poll for up to `SPIN`, then block.
@@ -59,21 +64,22 @@ impl Wait {
     fn role(self) -> &'static str {
         match self {
             Wait::Event => "iox-echo",
+            Wait::Semaphore => "iox-sem-echo",
             Wait::Poll => "iox-poll",
             Wait::Spin => "iox-spin",
         }
     }
 
     /// Receives what is there, waiting this way up to `timeout`.
-    fn receive<T: hybridnav_bus::Topic>(
+    fn receive<T: hybridnav_bus::Topic, S: BusService>(
         self,
-        sub: &Subscriber<T>,
+        sub: &Subscriber<T, S>,
         timeout: Duration,
         mut f: impl FnMut(&T::Payload),
     ) -> Result<usize, hybridnav_bus::BusError> {
         match self {
             Wait::Poll => sub.drain(|_, x| f(x)),
-            Wait::Event => sub.wait_and_drain(timeout, |_, x| f(x)),
+            Wait::Event | Wait::Semaphore => sub.wait_and_drain(timeout, |_, x| f(x)),
             Wait::Spin => {
                 let start = Instant::now();
                 while start.elapsed() < SPIN {
@@ -89,9 +95,9 @@ impl Wait {
     }
 }
 
-fn echo_iox(ns: &str, wait: Wait) {
-    let bus = Bus::open("bench-echo", &cfg(ns)).expect("bus");
-    let ping: Subscriber<topic::Telemetry> = bus.subscriber().expect("sub");
+fn echo_iox<S: BusService>(ns: &str, wait: Wait) {
+    let bus = Bus::<S>::open("bench-echo", &cfg(ns)).expect("bus");
+    let ping: Subscriber<topic::Telemetry, S> = bus.subscriber().expect("sub");
     let mut pong = bus.publisher::<topic::Outcome>().expect("pub");
     let mut idle = Instant::now();
     while idle.elapsed() < Duration::from_secs(5) {
@@ -129,9 +135,16 @@ fn report(name: &str, h: &Histogram<u64>) {
 }
 
 fn iox(child_cpu: usize, wait: Wait) -> Histogram<u64> {
+    match wait {
+        Wait::Semaphore => iox_on::<SemaphoreSvc>(child_cpu, wait),
+        _ => iox_on::<Svc>(child_cpu, wait),
+    }
+}
+
+fn iox_on<S: BusService>(child_cpu: usize, wait: Wait) -> Histogram<u64> {
     let ns = format!("bench-hop-{}-{child_cpu}-{}", std::process::id(), wait.role());
-    let bus = Bus::open("bench-parent", &cfg(&ns)).expect("bus");
-    let pong: Subscriber<topic::Outcome> = bus.subscriber().expect("sub");
+    let bus = Bus::<S>::open("bench-parent", &cfg(&ns)).expect("bus");
+    let pong: Subscriber<topic::Outcome, S> = bus.subscriber().expect("sub");
     let mut ping = bus.publisher::<topic::Telemetry>().expect("pub");
     let mut child = spawn(wait.role(), &ns, child_cpu);
     let mut h = Histogram::<u64>::new(3).expect("hist");
@@ -200,9 +213,21 @@ fn main() {
         pin(cpu);
     }
     match std::env::var("HYBRIDNAV_BENCH_ROLE").as_deref() {
-        Ok("iox-echo") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Event),
-        Ok("iox-poll") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Poll),
-        Ok("iox-spin") => return echo_iox(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Spin),
+        Ok("iox-echo") => {
+            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Event);
+        }
+        Ok("iox-sem-echo") => {
+            return echo_iox::<SemaphoreSvc>(
+                &std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(),
+                Wait::Semaphore,
+            );
+        }
+        Ok("iox-poll") => {
+            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Poll);
+        }
+        Ok("iox-spin") => {
+            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Spin);
+        }
         Ok("uds-echo") => return echo_uds(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default()),
         _ => {}
     }
@@ -215,6 +240,7 @@ fn main() {
     for round in 1..=rounds {
         for (cpu, place) in placements {
             report(&format!("iceoryx2 event-driven, {place} ({round})"), &iox(*cpu, Wait::Event));
+            report(&format!("iceoryx2 semaphore event, {place} ({round})"), &iox(*cpu, Wait::Semaphore));
             report(
                 &format!("iceoryx2 spin {} us, then event, {place} ({round})", SPIN.as_micros()),
                 &iox(*cpu, Wait::Spin),

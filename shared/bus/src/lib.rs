@@ -62,6 +62,14 @@ use std::time::Duration;
 /// The iceoryx2 service variant used everywhere (ports are `Send`).
 pub type Svc = ipc_threadsafe::Service;
 
+pub mod semaphore;
+pub use semaphore::SemaphoreSvc;
+
+/// What [`Bus`], [`Publisher`] and [`Subscriber`] may run on: [`Svc`] (the
+/// services), or another iceoryx2 service type such as [`SemaphoreSvc`]
+/// (benchmarks). WaitSets and file descriptors exist for [`Svc`] only.
+pub use iceoryx2::service::Service as BusService;
+
 /// Why the bus failed.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -164,14 +172,14 @@ pub fn now_ns() -> u64 {
 }
 
 /// A process's connection to the bus: one iceoryx2 node.
-pub struct Bus {
-    node: Node<Svc>,
+pub struct Bus<S: BusService = Svc> {
+    node: Node<S>,
     namespace: String,
 }
 
-impl Bus {
+impl<S: BusService> Bus<S> {
     /// Creates the node `name` (e.g. `serial-ingress`) on the bus of `cfg`.
-    pub fn open(name: &str, cfg: &BusConfig) -> Result<Bus, BusError> {
+    pub fn open(name: &str, cfg: &BusConfig) -> Result<Bus<S>, BusError> {
         let node_name =
             NodeName::new(name).map_err(|e| BusError::Name { name: name.into(), reason: format!("{e:?}") })?;
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
@@ -187,7 +195,7 @@ impl Bus {
         };
         let builder =
             NodeBuilder::new().name(&node_name).signal_handling_mode(SignalHandlingMode::Disabled).config(&config);
-        let node = builder.create::<Svc>().map_err(|e| ice(format!("create node {name}"))(&e))?;
+        let node = builder.create::<S>().map_err(|e| ice(format!("create node {name}"))(&e))?;
         Ok(Bus { node, namespace: cfg.namespace.clone() })
     }
 
@@ -201,7 +209,7 @@ impl Bus {
         ServiceName::new(&full).map_err(|e| BusError::Name { name: full, reason: format!("{e:?}") })
     }
 
-    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, BusError> {
+    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, BusError> {
         let name = self.service_name(topic)?;
         self.node
             .service_builder(&name)
@@ -213,7 +221,7 @@ impl Bus {
             .map_err(|e| ice(format!("event service {topic}"))(&e))
     }
 
-    fn pubsub<T: Topic>(&self) -> Result<PubSubFactory<T::Payload, Stamp>, BusError> {
+    fn pubsub<T: Topic>(&self) -> Result<PubSubFactory<T::Payload, Stamp, S>, BusError> {
         let name = self.service_name(T::NAME)?;
         self.node
             .service_builder(&name)
@@ -231,7 +239,7 @@ impl Bus {
     }
 
     /// A publisher on topic `T`.
-    pub fn publisher<T: Topic>(&self) -> Result<Publisher<T>, BusError> {
+    pub fn publisher<T: Topic>(&self) -> Result<Publisher<T, S>, BusError> {
         let factory = self.pubsub::<T>()?;
         let port = factory
             .publisher_builder()
@@ -245,14 +253,16 @@ impl Bus {
     }
 
     /// A subscriber on topic `T`.
-    pub fn subscriber<T: Topic>(&self) -> Result<Subscriber<T>, BusError> {
+    pub fn subscriber<T: Topic>(&self) -> Result<Subscriber<T, S>, BusError> {
         let factory = self.pubsub::<T>()?;
         let port = factory.subscriber_builder().create().map_err(|e| ice(format!("subscriber {}", T::NAME))(&e))?;
         let listener =
             self.event(T::NAME)?.listener_builder().create().map_err(|e| ice(format!("listener {}", T::NAME))(&e))?;
         Ok(Subscriber { port, listener, gaps: RefCell::default() })
     }
+}
 
+impl Bus<Svc> {
     fn prompt_service(&self) -> Result<PubSubFactory<[u8], PromptHeader>, BusError> {
         let name = self.service_name(PROMPT_TOPIC)?;
         self.node
@@ -320,15 +330,15 @@ impl GapCounter {
 }
 
 /// Publishes samples of topic `T` and wakes its subscribers.
-pub struct Publisher<T: Topic> {
-    port: IoxPublisher<Svc, T::Payload, Stamp>,
-    notifier: IoxNotifier<Svc>,
-    factory: PubSubFactory<T::Payload, Stamp>,
+pub struct Publisher<T: Topic, S: BusService = Svc> {
+    port: IoxPublisher<S, T::Payload, Stamp>,
+    notifier: IoxNotifier<S>,
+    factory: PubSubFactory<T::Payload, Stamp, S>,
     seq: u64,
     undelivered: u64,
 }
 
-type PubSubFactory<P, H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, P, H>;
+type PubSubFactory<P, H, S = Svc> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, P, H>;
 
 /// Subscribers that a send reaching `delivered` of `subscribers` missed: a
 /// subscriber whose queue is full is skipped by `DiscardData` backpressure and
@@ -337,7 +347,7 @@ fn missed(subscribers: usize, delivered: usize) -> u64 {
     subscribers.saturating_sub(delivered) as u64
 }
 
-impl<T: Topic> Publisher<T> {
+impl<T: Topic, S: BusService> Publisher<T, S> {
     /// Publishes `payload`; `origin_ns` is the receive time of the serial frame it
     /// stems from (0: none). Returns the number of subscribers it reached.
     pub fn publish(&mut self, payload: &T::Payload, origin_ns: u64) -> Result<usize, BusError> {
@@ -363,13 +373,13 @@ impl<T: Topic> Publisher<T> {
 }
 
 /// Receives samples of topic `T`.
-pub struct Subscriber<T: Topic> {
-    port: IoxSubscriber<Svc, T::Payload, Stamp>,
-    listener: IoxListener<Svc>,
+pub struct Subscriber<T: Topic, S: BusService = Svc> {
+    port: IoxSubscriber<S, T::Payload, Stamp>,
+    listener: IoxListener<S>,
     gaps: RefCell<GapCounter>,
 }
 
-impl<T: Topic> Subscriber<T> {
+impl<T: Topic, S: BusService> Subscriber<T, S> {
     /// Consumes pending wake-ups and hands every queued sample to `f`; returns
     /// how many there were. Call it whenever the listener fires.
     /// Takes `&self` so the listener can stay attached to a WaitSet meanwhile.
@@ -397,7 +407,9 @@ impl<T: Topic> Subscriber<T> {
     pub fn lost(&self) -> u64 {
         self.gaps.borrow().lost
     }
+}
 
+impl<T: Topic> Subscriber<T, Svc> {
     /// The listener, to attach to a WaitSet.
     pub fn listener(&self) -> &IoxListener<Svc> {
         &self.listener
