@@ -137,6 +137,13 @@ pub struct TrainConfig {
     /// applies to those too, so the learner is taught in the states its own
     /// mistakes lead to, not only in the teacher's.
     pub dagger: bool,
+    /// Every this many episodes the learner's greedy network is scored on the
+    /// training worlds (`select_episodes` each, seeds of their own) and the
+    /// best-scoring one is the result instead of the last: early stopping on
+    /// the training maps, never the measured ones. 0: off (the last network).
+    pub select_every: usize,
+    /// Greedy episodes per training world in each selection round.
+    pub select_episodes: usize,
 }
 
 impl Default for TrainConfig {
@@ -165,6 +172,8 @@ impl Default for TrainConfig {
             demo_share: 0.25,
             teacher_lookahead: 0,
             dagger: false,
+            select_every: 0,
+            select_episodes: 3,
         }
     }
 }
@@ -202,6 +211,97 @@ pub struct Trained {
     pub demonstrations: usize,
     /// Transitions of the learner the teacher labelled (DAgger).
     pub labelled: usize,
+    /// Every selection round (empty when `select_every` is 0).
+    pub selection: Vec<SelectionRound>,
+    /// The episode after which the network in `blob` was taken: the best
+    /// selection round, or the last episode.
+    pub chosen_after: usize,
+}
+
+/// One selection round: how the learner's greedy network did on the
+/// training worlds after `episode` episodes.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SelectionRound {
+    /// Episodes trained before it.
+    pub episode: usize,
+    /// Greedy episodes run (worlds × `select_episodes`).
+    pub runs: usize,
+    /// Of which reached the goal.
+    pub successes: usize,
+    /// Of which collided.
+    pub collisions: usize,
+}
+
+/// The selection rounds so far and the best one's network.
+#[derive(Default)]
+struct Selection {
+    rounds: Vec<SelectionRound>,
+    /// The best round's key, blob and episode.
+    best: Option<(RoundKey, Vec<u8>, usize)>,
+}
+
+/// How rounds compare: more successes, then fewer collisions.
+type RoundKey = (usize, std::cmp::Reverse<usize>);
+
+impl Selection {
+    /// A round's score and its network; kept when strictly better than the
+    /// best so far (on a tie the earlier network stays).
+    fn offer(&mut self, round: SelectionRound, blob: Vec<u8>) {
+        let key = (round.successes, std::cmp::Reverse(round.collisions));
+        if self.best.as_ref().is_none_or(|(k, _, _)| key > *k) {
+            self.best = Some((key, blob, round.episode));
+        }
+        self.rounds.push(round);
+    }
+
+    /// The network to ship and after which episode it was taken: the best
+    /// round's, or `last` (after `episodes`) when there was no round.
+    fn result(self, last: Vec<u8>, episodes: usize) -> (Vec<u8>, usize, Vec<SelectionRound>) {
+        match self.best {
+            Some((_, blob, after)) => (blob, after, self.rounds),
+            None => (last, episodes, self.rounds),
+        }
+    }
+}
+
+/// Seeds of the selection episodes: a stream of their own, apart from the
+/// training episodes' (`episode_seed(seed, episode)`).
+const SELECTION_SEED_SALT: u64 = 0x5e1e_c7ed_0000_0000;
+
+/// Runs the greedy `actor` for `per_world` episodes in a copy of every world
+/// (the same seeds every round, so rounds compare the networks alone).
+fn score(
+    actor: &Mlp,
+    worlds: &[World],
+    per_world: usize,
+    round_episode: usize,
+    ctx: &StepCtx,
+    cfg: &TrainConfig,
+) -> SelectionRound {
+    let (mut successes, mut collisions) = (0, 0);
+    let timeout_steps = (cfg.timeout_s * 10.0) as usize;
+    for (wi, w) in worlds.iter().enumerate() {
+        for j in 0..per_world {
+            let mut world = w.clone();
+            world.reset(episode_seed(cfg.seed ^ SELECTION_SEED_SALT, (wi * per_world + j) as u64));
+            let mut view = View::start(&mut world, ctx.ccfg.sensors);
+            let mut prev = Action::Stop;
+            for _ in 0..timeout_steps {
+                let a = hybridnav_firmware::qlearning::argmax(&actor.forward(&view.inputs(prev))).0;
+                match agent_step(&mut world, &mut view, a, ctx).1 {
+                    Some(Outcome::Success) => successes += 1,
+                    Some(Outcome::Collision) => collisions += 1,
+                    Some(Outcome::Timeout) => {}
+                    None => {
+                        prev = a;
+                        continue;
+                    }
+                }
+                break;
+            }
+        }
+    }
+    SelectionRound { episode: round_episode, runs: worlds.len() * per_world, successes, collisions }
 }
 
 struct Transition {
@@ -580,6 +680,7 @@ pub fn train(
     };
     let (mut transitions, mut labelled) = (0usize, 0usize);
     let mut logs = Vec::with_capacity(cfg.episodes);
+    let mut selection = Selection::default();
     for ep in 0..cfg.episodes {
         let wi = ep % worlds.len();
         let world = &mut worlds[wi];
@@ -633,9 +734,17 @@ pub fn train(
         let log = EpisodeLog { episode: ep, world: wi, outcome, episode_return: ret, steps, epsilon };
         progress(&log);
         logs.push(log);
+        if cfg.select_every > 0 && (ep + 1).is_multiple_of(cfg.select_every) {
+            let blob = learner.net.blob(&learner.widths, &cfg.name)?;
+            let actor = Mlp::from_blob(&blob).map_err(|_| TrainError::Shape(learner.widths.clone()))?;
+            selection.offer(score(&actor, worlds, cfg.select_episodes.max(1), ep + 1, &ctx, cfg), blob);
+        }
     }
+    let (blob, chosen_after, selection) = selection.result(learner.net.blob(&learner.widths, &cfg.name)?, cfg.episodes);
     Ok(Trained {
-        blob: learner.net.blob(&learner.widths, &cfg.name)?,
+        blob,
+        selection,
+        chosen_after,
         episodes: logs,
         updates: learner.updates,
         transitions,
@@ -712,6 +821,50 @@ mod tests {
         // Reproducible: the same seed gives the same bytes.
         let again = train(&mut [room()], &cfg, |_| {}).unwrap();
         assert_eq!(again.blob, t.blob);
+    }
+
+    #[test]
+    fn selection_rounds_score_the_networks_and_the_chosen_one_is_shipped() {
+        let mut cfg = TrainConfig {
+            episodes: 60,
+            hidden: vec![8],
+            warmup: 100,
+            target_every: 50,
+            timeout_s: 10.0,
+            select_every: 10,
+            select_episodes: 2,
+            ..taught(Action::Forward)
+        };
+        cfg.teacher_episodes = 10;
+        let mut worlds = [room()];
+        let t = train(&mut worlds, &cfg, |_| {}).unwrap();
+        assert_eq!(t.selection.len(), 6);
+        let best = t.selection.iter().max_by_key(|r| (r.successes, std::cmp::Reverse(r.collisions))).unwrap();
+        let first_best =
+            t.selection.iter().find(|r| (r.successes, r.collisions) == (best.successes, best.collisions)).unwrap();
+        assert_eq!(t.chosen_after, first_best.episode, "{:?}", t.selection);
+        // The blob is that round's network: scored again, it does exactly as well.
+        let ccfg = ControllerConfig::default();
+        let ctx = StepCtx { ccfg: &ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps), gamma: cfg.gamma };
+        let again = score(&Mlp::from_blob(&t.blob).unwrap(), &worlds, 2, t.chosen_after, &ctx, &cfg);
+        assert_eq!((again.successes, again.collisions), (first_best.successes, first_best.collisions));
+        // Off: no rounds, the last network.
+        let off = train(&mut [room()], &TrainConfig { select_every: 0, ..cfg.clone() }, |_| {}).unwrap();
+        assert!(off.selection.is_empty());
+        assert_eq!(off.chosen_after, cfg.episodes);
+    }
+
+    #[test]
+    fn the_best_round_is_kept_and_the_earlier_one_on_a_tie() {
+        let round = |episode, successes, collisions| SelectionRound { episode, runs: 10, successes, collisions };
+        let mut s = Selection::default();
+        for (i, (ok, crash)) in [(2, 8), (5, 5), (5, 3), (5, 3), (4, 0)].into_iter().enumerate() {
+            s.offer(round(10 * (i + 1), ok, crash), vec![i as u8]);
+        }
+        let (blob, after, rounds) = s.result(vec![99], 50);
+        // Most successes first, then fewest collisions; of the equal (5, 3) the earlier.
+        assert_eq!((blob, after, rounds.len()), (vec![2], 30, 5));
+        assert_eq!(Selection::default().result(vec![99], 50), (vec![99], 50, vec![]));
     }
 
     #[test]

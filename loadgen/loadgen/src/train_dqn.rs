@@ -64,6 +64,13 @@ pub struct TrainDqnArgs {
     /// The learner's initial ε (after the teacher's episodes).
     #[arg(long, default_value_t = 0.3)]
     epsilon_start: f32,
+    /// Every N episodes, score the greedy network on the training maps and
+    /// keep the best one instead of the last (early stopping; 0: off).
+    #[arg(long, default_value_t = 0)]
+    select_every: usize,
+    /// Greedy episodes per training world (map × scenario) in each selection round.
+    #[arg(long, default_value_t = 3)]
+    select_episodes: usize,
     /// Where the blob goes.
     #[arg(long, default_value = "out/dqn/dqn-trained.bin")]
     out: PathBuf,
@@ -105,6 +112,8 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         epsilon_start: a.epsilon_start,
         teacher_lookahead: a.teacher_lookahead,
         dagger: a.dagger,
+        select_every: a.select_every,
+        select_episodes: a.select_episodes,
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
@@ -139,6 +148,7 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         &serde_json::json!({
             "config": cfg, "maps": a.maps, "wall_time_s": wall_s, "updates": trained.updates,
             "transitions": trained.transitions, "demonstrations": trained.demonstrations, "labelled": trained.labelled, "blob_bytes": trained.blob.len(),
+            "selection": trained.selection, "chosen_after": trained.chosen_after,
             "blocks": blocks, "episodes": trained.episodes,
         }),
     )?;
@@ -159,6 +169,13 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
     )?;
     for (x, s, r) in &blocks {
         println!("episodes {x:>5.0}: success {:>3.0}%  mean return {r:>7.2}", s * 100.0);
+    }
+    for r in &trained.selection {
+        let mark = if r.episode == trained.chosen_after { "  <- kept" } else { "" };
+        println!(
+            "selection after {:>5} episodes: {:>3} of {} greedy runs reached the goal, {} collided{mark}",
+            r.episode, r.successes, r.runs, r.collisions
+        );
     }
     println!(
         "trained {} episodes ({} updates) in {wall_s:.0} s -> {} ({} bytes)",
