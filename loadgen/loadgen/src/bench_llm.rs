@@ -88,10 +88,15 @@ pub struct Row {
     pub model_answer_share: f64,
     /// Mean tokens of the rendered prompt.
     pub prompt_tokens_cold: f64,
-    /// Mean tokens evaluated after the cached prefix.
+    /// Mean tokens evaluated: not held in the KV cache (the prefix and the
+    /// start of the tail shared with the last request of that prefix are).
     pub prompt_tokens_evaluated: f64,
     /// Mean tokens generated.
     pub generated_tokens: f64,
+    /// Mean time in the model per run (evaluation and generation), ms: the
+    /// rest of `p50_ms`… is the services and the bus. An addition to the
+    /// issue's keys, which says why a target is missed.
+    pub model_ms: f64,
 }
 
 /// The llm-worker counters a situation's tokens come from.
@@ -103,6 +108,8 @@ struct Tokens {
     prompt: u64,
     evaluated: u64,
     generated: u64,
+    /// Time in the model of those runs, µs.
+    model_us: u64,
     /// Why the rules answered instead (`fb_*` counters: deadline, expired, invalid…).
     fallbacks: std::collections::BTreeMap<String, u64>,
 }
@@ -116,6 +123,7 @@ impl Tokens {
             prompt: g("prompt_tokens"),
             evaluated: g("evaluated_tokens"),
             generated: g("generated_tokens"),
+            model_us: g("model_us"),
             fallbacks: c.iter().filter(|(k, _)| k.starts_with("fb_")).map(|(k, v)| (k.clone(), *v)).collect(),
         }
     }
@@ -128,6 +136,7 @@ impl Tokens {
             prompt: d(self.prompt, before.prompt),
             evaluated: d(self.evaluated, before.evaluated),
             generated: d(self.generated, before.generated),
+            model_us: d(self.model_us, before.model_us),
             fallbacks: self
                 .fallbacks
                 .iter()
@@ -143,6 +152,7 @@ impl Tokens {
         self.prompt += o.prompt;
         self.evaluated += o.evaluated;
         self.generated += o.generated;
+        self.model_us += o.model_us;
         for (k, v) in &o.fallbacks {
             *self.fallbacks.entry(k.clone()).or_default() += v;
         }
@@ -264,7 +274,7 @@ fn bench_model(
         all.tokens.add(&m.tokens);
         let row = row_of(label, t.situation().name(), &m);
         eprintln!(
-            "bench-llm: {label} {:<27} p50 {:>7.1} p99 {:>7.1} ms, model {:>3.0} %, {} runs: evaluated {:>5.1} of {:>5.1} tokens, rules because {:?}",
+            "bench-llm: {label} {:<27} p50 {:>7.1} p99 {:>7.1} ms, model {:>3.0} %, {} runs: evaluated {:>5.1} of {:>5.1} tokens, {:>6.1} ms in the model, rules because {:?}",
             row.situation,
             row.p50_ms,
             row.p99_ms,
@@ -272,6 +282,7 @@ fn bench_model(
             m.tokens.runs,
             row.prompt_tokens_evaluated,
             row.prompt_tokens_cold,
+            row.model_ms,
             m.tokens.fallbacks
         );
         rows.push(row);
@@ -299,6 +310,7 @@ fn row_of(model: &str, situation: &str, m: &Measured) -> Row {
         prompt_tokens_cold: per(m.tokens.prompt),
         prompt_tokens_evaluated: per(m.tokens.evaluated),
         generated_tokens: per(m.tokens.generated),
+        model_ms: per(m.tokens.model_us) / 1000.0,
     }
 }
 

@@ -5,9 +5,13 @@
 //! ends: the part before is the same for every request of a (situation,
 //! policy, correction) and its KV state is computed once, snapshotted
 //! (`state_seq_get`), and restored (`state_seq_set`) when that prefix comes
-//! back — or simply kept when the same prefix is asked twice in a row (then only
-//! the tail is dropped from the cache). Only the tail is evaluated per request,
-//! followed by the answer's prefill (its fixed JSON opening, e.g.
+//! back — or simply kept when the same prefix is asked twice in a row. The
+//! snapshot is taken again after each request's tail, so it also holds the
+//! last tail of that prefix: a new tail is evaluated only from the first
+//! token where it differs from that one (a tail opens with the retrieved
+//! examples, which similar situations share; llama.cpp's server reuses a
+//! common prompt start the same way). So per request only the tail's new part
+//! is evaluated, followed by the answer's prefill (its fixed JSON opening, e.g.
 //! `{"action":"`). Generation is greedy under the request's GBNF grammar for the
 //! rest of the answer and stops as soon as the answer is a complete JSON object
 //! (without evaluating that last token), at EOG, at `max_tokens`, or at the
@@ -64,7 +68,8 @@ pub struct Generation {
     pub text: String,
     /// Tokens of the rendered prompt.
     pub prompt_tokens: usize,
-    /// Of which came from the prefix cache.
+    /// Of which the KV cache held already (the prefix, and the start of the
+    /// tail shared with the last request of that prefix).
     pub cached_tokens: usize,
     /// Tokens generated.
     pub generated: usize,
@@ -83,7 +88,8 @@ pub struct Scored {
     pub margin: f32,
     /// Tokens of the rendered prompt.
     pub prompt_tokens: usize,
-    /// Of which came from the prefix cache.
+    /// Of which the KV cache held already (the prefix, and the start of the
+    /// tail shared with the last request of that prefix).
     pub cached_tokens: usize,
     /// Time spent.
     pub elapsed: Duration,
@@ -137,9 +143,29 @@ pub trait Engine {
     fn token_counts(&self, prefix: &str, tail: &str) -> (usize, usize);
 }
 
+/// A prefix's kept KV state: the prefix (`tokens` long), then the tail of
+/// the last request that used it (`tail`), whose start the next request may
+/// share (the retrieved examples come first in a tail).
 struct Cached {
     state: SeqState,
     tokens: usize,
+    tail: Vec<LlamaToken>,
+}
+
+/// What sequence 0 of the KV cache holds: a rendered prefix of `tokens`, then
+/// `tail` (anything after those — generated tokens — is stale).
+struct Current {
+    prefix: String,
+    tokens: usize,
+    tail: Vec<LlamaToken>,
+}
+
+/// How many tokens at the start of `next` the KV already holds from `kept`:
+/// their common start, but never all of `next` — its last token must be
+/// decoded again for its logits.
+fn reusable(kept: &[LlamaToken], next: &[LlamaToken]) -> usize {
+    let common = kept.iter().zip(next).take_while(|(a, b)| a == b).count();
+    common.min(next.len().saturating_sub(1))
 }
 
 /// The llama.cpp engine.
@@ -151,7 +177,7 @@ pub struct LlamaEngine {
     system: String,
     cfg: EngineConfig,
     cache: HashMap<String, Cached>,
-    current: Option<(String, usize)>,
+    current: Option<Current>,
     cost: CostModel,
     /// Prefix lookups that found a kept state.
     pub hits: u64,
@@ -228,6 +254,21 @@ impl Default for CostModel {
 /// Marks the end of the user prefix in the rendered chat; never part of a prompt.
 const SPLIT_MARK: &str = "\u{1}HYBRIDNAV-SPLIT\u{1}";
 
+/// The process's llama.cpp backend: initialised once (llama.cpp refuses a
+/// second initialisation) and kept, so that several engines may share it.
+fn backend() -> Result<&'static LlamaBackend, EngineError> {
+    static BACKEND: std::sync::Mutex<Option<&'static LlamaBackend>> = std::sync::Mutex::new(None);
+    let mut b = BACKEND.lock().map_err(|_| llama("backend lock poisoned"))?;
+    if let Some(b) = *b {
+        return Ok(b);
+    }
+    let mut backend = LlamaBackend::init().map_err(llama)?;
+    backend.void_logs();
+    let backend: &'static LlamaBackend = Box::leak(Box::new(backend));
+    *b = Some(backend);
+    Ok(backend)
+}
+
 impl LlamaEngine {
     /// Loads `model` (any llama.cpp GGUF) and creates its context. The backend
     /// and model live for the rest of the process.
@@ -235,9 +276,7 @@ impl LlamaEngine {
         if !model_path.is_file() {
             return Err(EngineError::Llama(format!("model file {} does not exist", model_path.display())));
         }
-        let mut backend = LlamaBackend::init().map_err(llama)?;
-        backend.void_logs();
-        let backend: &'static LlamaBackend = Box::leak(Box::new(backend));
+        let backend = backend()?;
         let model = LlamaModel::load_from_file(backend, model_path, &LlamaModelParams::default()).map_err(|e| {
             EngineError::Llama(format!("cannot load {}: {e} (corrupt or not a GGUF model?)", model_path.display()))
         })?;
@@ -329,26 +368,33 @@ impl LlamaEngine {
         Ok(())
     }
 
-    /// Puts the KV state of `prefix` (rendered) in sequence 0; returns its length
-    /// and whether it came from the cache.
-    fn load_prefix(&mut self, rendered: &str) -> Result<(usize, bool), EngineError> {
-        if let Some((p, n)) = &self.current
-            && p == rendered
+    /// Puts the KV state of `prefix` (rendered) in sequence 0, followed by the
+    /// start of `tail` that the kept state shares with it; returns the prefix
+    /// length, how many tail tokens are already there, and whether the prefix
+    /// came from the cache.
+    fn load_prefix(&mut self, rendered: &str, tail: &[LlamaToken]) -> Result<(usize, usize, bool), EngineError> {
+        if let Some(c) = self.current.as_mut()
+            && c.prefix == rendered
         {
-            let n = *n;
-            self.ctx.kv_cache_seq_rm(0, Some(n as u32), None).map_err(llama)?;
+            let (n, keep) = (c.tokens, reusable(&c.tail, tail));
+            c.tail.truncate(keep);
+            self.ctx.kv_cache_seq_rm(0, Some((n + keep) as u32), None).map_err(llama)?;
             self.hits += 1;
-            return Ok((n, true));
+            return Ok((n, keep, true));
         }
         self.ctx.clear_kv_cache();
         self.current = None;
         if let Some(c) = self.cache.get(rendered) {
-            let n = c.tokens;
-            let restored = self.ctx.state_seq_set(&c.state, 0);
+            let (n, keep) = (c.tokens, reusable(&c.tail, tail));
+            let restored = self
+                .ctx
+                .state_seq_set(&c.state, 0)
+                .map_err(llama)
+                .and_then(|_| self.ctx.kv_cache_seq_rm(0, Some((n + keep) as u32), None).map_err(llama));
             if restored.is_ok() {
-                self.current = Some((rendered.to_string(), n));
+                self.current = Some(Current { prefix: rendered.to_string(), tokens: n, tail: tail[..keep].to_vec() });
                 self.hits += 1;
-                return Ok((n, true));
+                return Ok((n, keep, true));
             }
             self.ctx.clear_kv_cache();
         }
@@ -359,18 +405,35 @@ impl LlamaEngine {
         }
         self.decode(&tokens, 0, false, None)?;
         let state = self.ctx.state_seq_get(0, LlamaStateSeqFlags::empty()).map_err(llama)?;
-        self.cache.insert(rendered.to_string(), Cached { state, tokens: tokens.len() });
-        self.current = Some((rendered.to_string(), tokens.len()));
-        Ok((tokens.len(), false))
+        self.cache.insert(rendered.to_string(), Cached { state, tokens: tokens.len(), tail: Vec::new() });
+        self.current = Some(Current { prefix: rendered.to_string(), tokens: tokens.len(), tail: Vec::new() });
+        Ok((tokens.len(), 0, false))
+    }
+
+    /// Sequence 0 now holds the prefix and all of `tail`: keeps that state as
+    /// the prefix's (a few MB of KV copied, ~1–2 ms for SmolLM2), so that the
+    /// next request with this prefix starts from this tail's tokens even when
+    /// other prefixes came in between.
+    fn keep_tail(&mut self, rendered: &str, tail: &[LlamaToken]) -> Result<(), EngineError> {
+        if let Some(c) = self.current.as_mut() {
+            c.tail = tail.to_vec();
+        }
+        let state = self.ctx.state_seq_get(0, LlamaStateSeqFlags::empty()).map_err(llama)?;
+        if let Some(c) = self.cache.get_mut(rendered) {
+            c.state = state;
+            c.tail = tail.to_vec();
+        }
+        Ok(())
     }
 }
 
 impl LlamaEngine {
     /// Evaluates a prompt: the rendered prefix `rp` from the cache, then
-    /// `tail` (logits for its last token), refusing at once what the cost
-    /// estimate says cannot finish before `deadline` (with generation when
-    /// `generates`) and what cannot fit the context with `reserve` tokens left.
-    /// Returns the prefix length and whether it came from the cache.
+    /// `tail` (logits for its last token) from where the kept state's tail
+    /// stops matching it, refusing at once what the cost estimate says cannot
+    /// finish before `deadline` (with generation when `generates`) and what
+    /// cannot fit the context with `reserve` tokens left. Returns the prefix
+    /// length, the tail tokens reused, and whether the prefix came from the cache.
     fn evaluate(
         &mut self,
         rp: &str,
@@ -379,22 +442,24 @@ impl LlamaEngine {
         generates: bool,
         deadline: Instant,
         started: Instant,
-    ) -> Result<(usize, bool), EngineError> {
+    ) -> Result<(usize, usize, bool), EngineError> {
         if tail.is_empty() {
             return Err(llama("empty prompt tail"));
         }
-        let (n_prefix, cached) = self.load_prefix(rp)?;
+        let (n_prefix, reused, cached) = self.load_prefix(rp, tail)?;
         if n_prefix + tail.len() + reserve >= self.cfg.context as usize {
             return Err(llama("prompt does not fit the context"));
         }
-        if Instant::now() + self.cost.predict(tail.len(), rp, generates) > deadline {
+        let todo = &tail[reused..];
+        if Instant::now() + self.cost.predict(todo.len(), rp, generates) > deadline {
             self.cost.refused();
             return Err(EngineError::Deadline(started.elapsed()));
         }
         let t_tail = Instant::now();
-        self.decode(tail, n_prefix, true, Some((deadline, started)))?;
-        self.cost.tail(t_tail.elapsed().as_micros() as f64 / tail.len() as f64);
-        Ok((n_prefix, cached))
+        self.decode(todo, n_prefix + reused, true, Some((deadline, started)))?;
+        self.cost.tail(t_tail.elapsed().as_micros() as f64 / todo.len() as f64);
+        self.keep_tail(rp, tail)?;
+        Ok((n_prefix, reused, cached))
     }
 }
 
@@ -410,7 +475,7 @@ impl Engine for LlamaEngine {
         let started = Instant::now();
         let (rp, rt) = self.render(prefix, tail);
         let tail_tokens = self.tokenize(&format!("{rt}{prefill}"), false);
-        let (n_prefix, cached) =
+        let (n_prefix, reused, cached) =
             self.evaluate(&rp, &tail_tokens, self.cfg.max_tokens as usize, true, deadline, started)?;
         let mut sampler = LlamaSampler::chain_simple([
             LlamaSampler::grammar(self.model, grammar, "root").map_err(|e| llama(format!("grammar: {e:?}")))?,
@@ -449,7 +514,7 @@ impl Engine for LlamaEngine {
         Ok(Generation {
             text: String::from_utf8_lossy(&text).into_owned(),
             prompt_tokens: n_prefix + tail_tokens.len(),
-            cached_tokens: if cached { n_prefix } else { 0 },
+            cached_tokens: if cached { n_prefix } else { 0 } + reused,
             generated,
             elapsed: started.elapsed(),
         })
@@ -481,12 +546,10 @@ impl Engine for LlamaEngine {
             }
             firsts.push(id);
         }
-        let (n_prefix, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
+        let (n_prefix, reused, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
         // A batch is not interrupted: a ranking that finished after the deadline
         // is too late to be the model's answer (the rules' is used instead).
         Self::check(deadline, started)?;
-        // The prefix's cached state no longer matches sequence 0 past the
-        // prefix; the next request drops the tail (load_prefix) as usual.
         let logits = self.ctx.get_logits_ith(-1);
         let (best, logprobs, margin) = rank(logits, &firsts).ok_or_else(|| llama("no finite logits"))?;
         Ok(Some(Scored {
@@ -494,7 +557,7 @@ impl Engine for LlamaEngine {
             logprobs,
             margin,
             prompt_tokens: n_prefix + tail_tokens.len(),
-            cached_tokens: if cached { n_prefix } else { 0 },
+            cached_tokens: if cached { n_prefix } else { 0 } + reused,
             elapsed: started.elapsed(),
         }))
     }
@@ -502,7 +565,7 @@ impl Engine for LlamaEngine {
     fn warm(&mut self, prefix: &str) -> Result<(), EngineError> {
         let (rp, _) = self.render(prefix, "");
         if !self.cache.contains_key(&rp) {
-            self.load_prefix(&rp)?;
+            self.load_prefix(&rp, &[])?;
         }
         Ok(())
     }
@@ -564,6 +627,67 @@ mod tests {
         assert!(matches!(r, Err(EngineError::Deadline(_))), "{r:?} (budget {budget:?}, whole {:?})", whole.elapsed);
         // It stopped at a token boundary after the deadline, not at the end.
         assert!(took < whole.elapsed, "took {took:?}, a whole answer takes {:?}", whole.elapsed);
+    }
+
+    /// The retrieved examples open every tail: a request whose examples match
+    /// the last one's with the same prefix evaluates only what follows them —
+    /// also when another prefix came in between — and the model ranks the
+    /// answers as a fresh engine that evaluates everything does.
+    #[test]
+    fn a_tail_that_starts_like_the_last_one_reuses_its_tokens_and_ranks_the_same() {
+        use hybridnav_advice::{Example, prompt_with};
+        use hybridnav_protocol::{Policy, Situation};
+        let all = hybridnav_advice::samples::all(Policy::QLearning);
+        let of = |s: Situation| all.iter().find(|t| t.situation() == s).unwrap().clone();
+        let (risk, speed) = (of(Situation::HighRiskAvoidance), of(Situation::AdaptiveSpeed));
+        let ex = [
+            Example {
+                summary: "front close, left far".into(),
+                answer: r#"{"action":"left"}"#.into(),
+                effective: Some(true),
+            },
+            Example {
+                summary: "front close, right far".into(),
+                answer: r#"{"action":"right"}"#.into(),
+                effective: Some(true),
+            },
+        ];
+        let first = prompt_with(&risk, &ex, true);
+        let mut other = risk.clone();
+        other.distances_mm = [70, 1500, 300];
+        let second = prompt_with(&other, &ex, true);
+        assert_eq!(first.prefix, second.prefix);
+        let between = prompt_with(&speed, &[], true);
+        let far = Instant::now() + Duration::from_secs(30);
+        let prefill = "{\"action\":\"";
+        let cands = ["left\"}".to_string(), "right\"}".to_string(), "stop\"}".to_string()];
+        let mut e = real_engine();
+        let a = e.score(&first.prefix, &first.tail, prefill, &cands, far).unwrap().unwrap();
+        assert_eq!(a.cached_tokens, 0, "a cold engine evaluates everything: {a:?}");
+        let _ = e.score(&between.prefix, &between.tail, prefill, &cands, far).unwrap();
+        let b = e.score(&second.prefix, &second.tail, prefill, &cands, far).unwrap().unwrap();
+        let (n_prefix, n_tail) = e.token_counts(&second.prefix, &second.tail);
+        let (_, n_examples) = e.token_counts(&second.prefix, second.tail.split("Now:").next().unwrap());
+        assert!(
+            b.cached_tokens >= n_prefix + n_examples - 1 && b.cached_tokens < n_prefix + n_tail,
+            "prefix {n_prefix} + examples {n_examples} of {n_tail} tail tokens, reused {b:?}"
+        );
+        // Kept in place (no other prefix between) or restored from the
+        // snapshot: the same KV, so the same bits.
+        let mut kept = real_engine();
+        let _ = kept.score(&first.prefix, &first.tail, prefill, &cands, far).unwrap();
+        let k = kept.score(&second.prefix, &second.tail, prefill, &cands, far).unwrap().unwrap();
+        assert_eq!(k.cached_tokens, b.cached_tokens);
+        assert_eq!(k.logprobs, b.logprobs, "restored vs kept");
+        // Against evaluating the whole tail: the same choice; the numbers move a
+        // little, because a different split of the tail into batches runs
+        // llama.cpp's matrix kernels with other roundings.
+        let fresh = real_engine().score(&second.prefix, &second.tail, prefill, &cands, far).unwrap().unwrap();
+        assert_eq!(fresh.cached_tokens, 0);
+        assert_eq!(b.best, fresh.best);
+        for (x, y) in b.logprobs.iter().zip(&fresh.logprobs) {
+            assert!((x - y).abs() < 0.3, "{:?} vs {:?}", b.logprobs, fresh.logprobs);
+        }
     }
 
     #[test]

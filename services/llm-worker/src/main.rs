@@ -98,6 +98,8 @@ struct Stats {
     evaluated_tokens: AtomicU64,
     /// Tokens generated.
     generated_tokens: AtomicU64,
+    /// Time those runs spent in the model (evaluation and generation), µs.
+    model_us: AtomicU64,
     /// Model answers dropped because the deadline had answered their request.
     late: AtomicU64,
     /// 0 loading, 1 loaded, 2 unavailable (the fallback answers everything).
@@ -150,6 +152,7 @@ impl Stats {
             ("prompt_tokens", g(&self.prompt_tokens)),
             ("evaluated_tokens", g(&self.evaluated_tokens)),
             ("generated_tokens", g(&self.generated_tokens)),
+            ("model_us", g(&self.model_us)),
             ("late_dropped", g(&self.late)),
             ("model_state", g(&self.model_state)),
             ("warm_prefixes", g(&self.warm_prefixes)),
@@ -282,6 +285,7 @@ fn inference(
             stats.prompt_tokens.fetch_add(g.prompt_tokens as u64, Ordering::Relaxed);
             stats.evaluated_tokens.fetch_add(g.prompt_tokens.saturating_sub(g.cached_tokens) as u64, Ordering::Relaxed);
             stats.generated_tokens.fetch_add(g.generated as u64, Ordering::Relaxed);
+            stats.model_us.fetch_add(g.elapsed.as_micros() as u64, Ordering::Relaxed);
         }
         if queue.end() {
             // The bus thread answered it with the rules at its deadline.
