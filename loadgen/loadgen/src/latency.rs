@@ -138,21 +138,9 @@ pub fn default_budgets() -> Vec<Budget> {
     ]
 }
 
+/// A budget's limit, `humantime`'s syntax (`2ms`, `1s`, `0.5ms`, `500us`).
 fn parse_duration(s: &str) -> anyhow::Result<Duration> {
-    let s = s.trim();
-    let (num, unit) = s.split_at(s.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(s.len()));
-    let v: f64 = num.parse().with_context(|| format!("bad number in duration {s:?}"))?;
-    let secs = match unit {
-        "s" => v,
-        "ms" => v / 1e3,
-        "us" | "µs" => v / 1e6,
-        "ns" => v / 1e9,
-        _ => bail!("unknown unit in {s:?} (use s, ms, us or ns)"),
-    };
-    if !secs.is_finite() || secs < 0.0 {
-        bail!("duration {s:?} out of range");
-    }
-    Ok(Duration::from_secs_f64(secs))
+    humantime::parse_duration(s.trim()).with_context(|| format!("bad duration {s:?} (e.g. 2ms, 1s, 500us)"))
 }
 
 fn parse_quantile(s: &str) -> anyhow::Result<f64> {
@@ -237,7 +225,9 @@ mod tests {
         assert!((b.quantile - 0.999).abs() < 1e-12);
         assert_eq!(quantile_name(b.quantile), "p99.9");
         assert!(parse_budget("nope=1s@p99").is_err());
-        assert!(parse_budget("ingress_hop=1y@p99").is_err());
+        assert_eq!(parse_budget("ingress_hop=0.5ms@p99").unwrap().limit, Duration::from_micros(500));
+        assert!(parse_budget("ingress_hop=1parsec@p99").is_err());
+        assert!(parse_budget("ingress_hop=ms@p99").is_err());
         assert!(parse_budget("ingress_hop=1s@99").is_err());
         assert!(parse_budget("ingress_hop=1s@p101").is_err());
     }

@@ -437,6 +437,8 @@ pub struct Estimate {
 }
 
 /// A proportion `k / n` with its Wilson score 95 % interval; `None` if `n` is 0.
+/// Written here: `statrs` has the distributions but no binomial interval, and
+/// the score interval is this one closed formula.
 pub fn wilson_interval(k: usize, n: usize) -> Option<Estimate> {
     if n == 0 {
         return None;
@@ -453,25 +455,13 @@ pub fn wilson_interval(k: usize, n: usize) -> Option<Estimate> {
     Some(Estimate { value: p, n, ci95: Some((low, high)) })
 }
 
-/// Two-sided 95 % quantile of Student's t with `df` degrees of freedom (t₀.₉₇₅):
-/// tabulated for 1–30, the Cornish–Fisher expansion (three terms, error < 10⁻⁴)
-/// beyond; `df` 0 gives infinity.
+/// Two-sided 95 % quantile of Student's t with `df` degrees of freedom
+/// (t₀.₉₇₅, `statrs`); `df` 0 gives infinity.
 pub fn t_quantile_975(df: usize) -> f64 {
-    const TABLE: [f64; 30] = [
-        12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
-        2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518,
-        2.0484, 2.0452, 2.0423,
-    ];
-    match df {
-        0 => f64::INFINITY,
-        1..=30 => TABLE[df - 1],
-        _ => {
-            let (z, v) = (Z_95, df as f64);
-            let (z3, z5, z7) = (z.powi(3), z.powi(5), z.powi(7));
-            z + (z3 + z) / (4.0 * v)
-                + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * v * v)
-                + (3.0 * z7 + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * v * v * v)
-        }
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    match StudentsT::new(0.0, 1.0, df as f64) {
+        Ok(t) if df > 0 => t.inverse_cdf(0.975),
+        _ => f64::INFINITY,
     }
 }
 

@@ -263,10 +263,11 @@ fn intervals() {
     let m = mean_interval(&[1.0, 2.0, 3.0, 4.0, 5.0]).unwrap();
     let (lo, hi) = m.ci95.unwrap();
     let half = 2.7764 * (2.5f64 / 5.0).sqrt();
-    assert!((m.value - 3.0).abs() < 1e-12 && (lo - (3.0 - half)).abs() < 1e-9 && (hi - (3.0 + half)).abs() < 1e-9);
+    assert!((m.value - 3.0).abs() < 1e-12 && (lo - (3.0 - half)).abs() < 1e-4 && (hi - (3.0 + half)).abs() < 1e-4);
     assert_eq!(mean_interval(&[4.0]).unwrap().ci95, None);
     assert_eq!(mean_interval(&[]), None);
-    // The t quantile joins the table smoothly and tends to z.
+    // The t quantile against published four-digit values; it tends to z.
+    assert!((t_quantile_975(1) - 12.7062).abs() < 1e-4);
     assert!((t_quantile_975(30) - 2.0423).abs() < 1e-4);
     assert!((t_quantile_975(31) - 2.0395).abs() < 1e-4);
     assert!((t_quantile_975(40) - 2.0211).abs() < 1e-4);

@@ -193,14 +193,27 @@ impl Every {
     }
 }
 
-/// Resident memory of this process in KiB (VmRSS), 0 when unknown.
+/// Resident memory of this process in KiB (`memory-stats`: VmRSS on Linux),
+/// 0 when unknown.
 pub fn rss_kb() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmRSS:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        })
-        .unwrap_or(0)
+    memory_stats::memory_stats().map_or(0, |m| m.physical_mem as u64 / 1024)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resident_memory_is_read_and_follows_what_the_process_touches() {
+        let before = rss_kb();
+        assert!(before > 0, "no RSS read");
+        // 64 MiB, every page written: resident now.
+        let mut big = vec![0u8; 64 << 20];
+        for i in (0..big.len()).step_by(4096) {
+            big[i] = 1;
+        }
+        let after = rss_kb();
+        assert!(after >= before + 32 * 1024, "{before} KiB -> {after} KiB");
+        std::hint::black_box(&big);
+    }
 }
