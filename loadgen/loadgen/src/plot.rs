@@ -175,22 +175,25 @@ pub fn trajectories(
     }
 }
 
+/// About 40 linear bins up to the maximum, from hdrhistogram's linear
+/// iterator: each bin's start (ms) and count, and the bins' width (ms).
+fn linear_bins(h: &Histogram<u64>) -> (Vec<(f64, u64)>, f64) {
+    let step_us = (h.max() / 40).max(1);
+    let bars = h
+        .iter_linear(step_us)
+        .map(|v| ((v.value_iterated_to() + 1).saturating_sub(step_us) as f64 / 1000.0, v.count_since_last_iteration()))
+        .collect();
+    (bars, step_us as f64 / 1000.0)
+}
+
 fn draw_hist<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, h: &Histogram<u64>, title: &str) -> anyhow::Result<()>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    // 40 linear bins over [0, max] in ms.
     let max_ms = (h.max() as f64 / 1000.0).max(1.0);
-    let bins = 40usize;
-    let width = max_ms / bins as f64;
-    let mut counts = vec![0u64; bins];
-    for v in h.iter_recorded() {
-        let ms = v.value_iterated_to() as f64 / 1000.0;
-        let i = ((ms / width) as usize).min(bins - 1);
-        counts[i] += v.count_at_value();
-    }
-    let top = counts.iter().copied().max().unwrap_or(1).max(1);
+    let (bars, width) = linear_bins(h);
+    let top = bars.iter().map(|b| b.1).max().unwrap_or(1).max(1);
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 18))
         .margin(10)
@@ -200,10 +203,10 @@ where
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     chart.configure_mesh().x_desc("ms").y_desc("count").draw().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     chart
-        .draw_series(counts.iter().enumerate().map(|(i, c)| {
-            let x0 = i as f64 * width;
-            Rectangle::new([(x0, 0), (x0 + width * 0.9, *c)], RGBColor(31, 119, 180).filled())
-        }))
+        .draw_series(
+            bars.iter()
+                .map(|(x0, c)| Rectangle::new([(*x0, 0), (x0 + width * 0.9, *c)], RGBColor(31, 119, 180).filled())),
+        )
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     for (q, label) in [(0.5, "p50"), (0.99, "p99")] {
         let x = h.value_at_quantile(q) as f64 / 1000.0;
@@ -371,5 +374,24 @@ pub fn curves(
         Some("svg") => draw_curves(SVGBackend::new(path, dims).into_drawing_area(), title, axes, series),
         Some("png") => draw_curves(BitMapBackend::new(path, dims).into_drawing_area(), title, axes, series),
         _ => bail!("plot file {} must end in .svg or .png", path.display()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_histogram_bins_hold_every_sample_once_in_order() {
+        let mut h = Histogram::<u64>::new(3).unwrap();
+        for us in [100u64, 150, 900, 20_000, 20_500, 399_000, 400_000] {
+            h.record(us).unwrap();
+        }
+        let (bins, width) = linear_bins(&h);
+        assert_eq!(bins.iter().map(|b| b.1).sum::<u64>(), h.len());
+        assert!(bins.len() <= 41, "{}", bins.len());
+        assert!((width - 10.0).abs() < 0.01, "{width}");
+        assert_eq!(bins[0], (0.0, 3));
+        assert!(bins.windows(2).all(|w| (w[1].0 - w[0].0 - width).abs() < 1e-9));
     }
 }
