@@ -160,6 +160,10 @@ pub struct Store {
     rows: u64,
 }
 
+/// Schema versions live in `PRAGMA user_version`, migrated in [`Store::open`]
+/// by hand: `rusqlite_migration` does the same, but its newest release
+/// (2.9.0) is built on rusqlite 0.43 and this workspace on 0.44 — two
+/// `libsqlite3-sys` cannot link into one binary.
 const SCHEMA_VERSION: i64 = 2;
 
 /// `advice.source` of an imported labelled example (beyond the protocol's
