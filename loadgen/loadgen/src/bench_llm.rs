@@ -203,13 +203,6 @@ fn situations() -> Vec<Trigger> {
     samples::all(Policy::QLearning)
 }
 
-/// The sample's readings, each scaled by 0.7–1.3: requests (and stored
-/// examples) differ as a robot's do, so neither the retrieval nor the
-/// model's reuse of the last tail (llm-worker) sees the same prompt twice.
-fn varied(d: [u16; 3], rng: &mut oorandom::Rand32) -> [u16; 3] {
-    d.map(|d| (f32::from(d) * (0.7 + 0.6 * rng.rand_float())) as u16)
-}
-
 /// Fills the store at `path` with `n` labelled rows per situation.
 fn fill_store(path: &Path, n: usize) -> anyhow::Result<usize> {
     let mut rows = Vec::new();
@@ -218,7 +211,7 @@ fn fill_store(path: &Path, n: usize) -> anyhow::Result<usize> {
         for k in 0..n {
             let mut t = base.clone();
             t.id = 1_000_000 + rows.len() as u32;
-            t.distances_mm = varied(base.distances_mm, &mut rng);
+            t = samples::varied(&t, || rng.rand_float());
             t.episode = k as u32;
             rows.push((t.clone(), fallback(&t).text(), true));
         }
@@ -267,8 +260,7 @@ fn bench_model(
         let before = worker_tokens(&mut mon, None)?;
         let mut m = Measured { hist: Histogram::new(3)?, by_model: 0, tokens: Tokens::default() };
         for _ in 0..a.requests {
-            let mut t = t.clone();
-            t.distances_mm = varied(t.distances_mm, &mut rng);
+            let mut t = samples::varied(&t, || rng.rand_float());
             t.id = next_id;
             next_id += 1;
             let (elapsed, source) = ask(&mut link, &t, wait)?;

@@ -443,13 +443,11 @@ fn bench(
     let mut warm = hdrhistogram::Histogram::<u64>::new(3)?;
     let mut reasons = std::collections::BTreeMap::<&str, u64>::new();
     let mut tokens = (0usize, 0usize, 0usize);
+    let mut rng = oorandom::Rand32::new(3);
     for i in 0..requests {
-        // The sample with its readings moved a little each time, as a robot's
-        // are: the engine reuses a tail's start that repeats, not a whole prompt.
-        let mut t = triggers[i % triggers.len()].clone();
-        let k = (i / triggers.len()) as u16;
-        t.distances_mm = t.distances_mm.map(|d| d.saturating_add(k.wrapping_mul(37) % 200));
-        let t = &t;
+        // The sample moved a little each time, as a robot's readings are: the
+        // engine reuses a tail's start that repeats, not a whole prompt.
+        let t = &samples::varied(&triggers[i % triggers.len()], || rng.rand_float());
         let p = hybridnav_advice::prompt(t, &[]);
         let header = PromptHeader {
             deadline_ns: hybridnav_bus::now_ns() + deadline_ms * 1_000_000,

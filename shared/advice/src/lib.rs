@@ -174,6 +174,40 @@ pub mod samples {
             .filter(|t| policy == Policy::QLearning || t.situation().applies_to_dqn())
             .collect()
     }
+
+    /// `t` with what its prompt shows moved as a robot's would between two
+    /// triggers of one situation: the readings and every number of the context
+    /// scaled by 0.7–1.3 (`next` gives uniform values in [0, 1)), shares and
+    /// rates kept in range. Benchmarks vary their requests with it: the model
+    /// reuses a tail's start that repeats, so a repeated prompt would be
+    /// answered from the KV cache, as no robot's is.
+    pub fn varied(t: &Trigger, mut next: impl FnMut() -> f32) -> Trigger {
+        let mut v = t.clone();
+        let mut k = || 0.7 + 0.6 * next();
+        v.distances_mm = t.distances_mm.map(|d| (f32::from(d) * k()) as u16);
+        match &mut v.context {
+            TriggerContext::HighRiskAvoidance { .. } => {}
+            TriggerContext::DeadlockResolution { progress_mm, .. } => {
+                *progress_mm = (f32::from(*progress_mm) * k()) as i16
+            }
+            TriggerContext::NavigationOptimization { margin, .. } => *margin = (*margin + 0.05) * k(),
+            TriggerContext::QTableEnhancement { low_q } => low_q.iter_mut().for_each(|e| e.q *= k()),
+            TriggerContext::AdaptiveExploration { epsilon, recent_rewards } => {
+                *epsilon = (*epsilon * k()).min(1.0);
+                recent_rewards.iter_mut().for_each(|r| *r *= k());
+            }
+            TriggerContext::LearningRateOptimization { alpha, td_error_abs, td_sign_flips } => {
+                *alpha = (*alpha * k()).min(1.0);
+                *td_error_abs *= k();
+                *td_sign_flips = (*td_sign_flips * k()).min(1.0);
+            }
+            TriggerContext::AdaptiveSpeed { speed, obstacle_density } => {
+                *speed = (*speed * k()).clamp(0.2, 1.0);
+                *obstacle_density = (*obstacle_density * k()).min(1.0);
+            }
+        }
+        v
+    }
 }
 
 #[cfg(test)]

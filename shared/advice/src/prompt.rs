@@ -281,6 +281,31 @@ mod tests {
     use crate::testing::{all, trigger};
 
     #[test]
+    fn a_varied_sample_changes_what_its_prompt_shows_and_stays_in_range() {
+        use hybridnav_protocol::TriggerContext as C;
+        let mut x = 0.0f32;
+        let mut next = || {
+            x = (x + 0.37) % 1.0;
+            x
+        };
+        for t in all(Policy::QLearning) {
+            let v = crate::samples::varied(&t, &mut next);
+            assert_ne!(prompt(&v, &[]).tail, prompt(&t, &[]).tail, "{:?}", t.situation());
+            assert_eq!(prompt(&v, &[]).prefix, prompt(&t, &[]).prefix);
+            match v.context {
+                C::AdaptiveExploration { epsilon, .. } => assert!((0.0..=1.0).contains(&epsilon)),
+                C::LearningRateOptimization { alpha, td_sign_flips, .. } => {
+                    assert!((0.0..=1.0).contains(&alpha) && (0.0..=1.0).contains(&td_sign_flips))
+                }
+                C::AdaptiveSpeed { speed, obstacle_density } => {
+                    assert!((0.2..=1.0).contains(&speed) && (0.0..=1.0).contains(&obstacle_density))
+                }
+                _ => {}
+            }
+        }
+    }
+
+    #[test]
     fn every_situation_has_a_prompt_with_its_variables() {
         for p in [Policy::QLearning, Policy::Dqn] {
             for t in all(p) {
