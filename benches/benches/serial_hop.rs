@@ -3,11 +3,16 @@
 //! build: `cargo build --release -p serial-ingress`, which `make bench` does).
 //! Frames are written 1 ms apart (10× the real telemetry rate). Also the bare
 //! pty hop (master → slave, in this process): loadgen's own share of any
-//! latency it measures through a pty.
+//! latency it measures through a pty. The ingress hop is also split in three
+//! by the sample's own stamps (serial-ingress writes the frame's read time as
+//! `origin_ns` and its publish time as `publish_ns`; one clock, one machine):
+//! write → read (the pty and tokio's wake-up), read → publish (COBS, CRC,
+//! postcard, the bus write), publish → received (the bus hop and the
+//! subscriber's wake-up).
 //!
 //! Run: `cargo bench -p hybridnav-benches --bench serial_hop` (`make bench`).
 use hdrhistogram::Histogram;
-use hybridnav_bus::{Bus, Subscriber, topic};
+use hybridnav_bus::{Bus, Subscriber, now_ns, topic};
 use hybridnav_config::Config;
 use hybridnav_harness::{Link, Monitor, Pty, default_bin_dir, unique_namespace};
 use hybridnav_protocol::{Message, encode_to_vec};
@@ -33,7 +38,15 @@ fn report(name: &str, h: &Histogram<u64>) {
     );
 }
 
-fn ingress() -> Histogram<u64> {
+/// The whole hop and its three parts (see the crate docs).
+struct Hops {
+    whole: Histogram<u64>,
+    to_read: Histogram<u64>,
+    to_publish: Histogram<u64>,
+    to_received: Histogram<u64>,
+}
+
+fn ingress() -> Hops {
     let bin = default_bin_dir().join("serial-ingress");
     let dir = tempfile::tempdir().expect("dir");
     let mut cfg = Config::default();
@@ -49,18 +62,31 @@ fn ingress() -> Histogram<u64> {
     let bus = Bus::open("bench-ingress-sub", &cfg.bus).expect("bus");
     let sub: Subscriber<topic::Telemetry> = bus.subscriber().expect("sub");
     let mut link = Link::open(&pty).expect("link");
-    let mut h = Histogram::<u64>::new(3).expect("hist");
+    let hist = || Histogram::<u64>::new(3).expect("hist");
+    let mut h = Hops { whole: hist(), to_read: hist(), to_publish: hist(), to_received: hist() };
     let frames: Vec<Vec<u8>> = (0..n_samples()).map(telemetry).collect();
     for (i, f) in frames.iter().enumerate() {
-        let t = Instant::now();
+        let (t, written_ns) = (Instant::now(), now_ns());
         link.write(f).expect("write");
-        let mut got = false;
-        while !got {
-            if sub.wait_and_drain(Duration::from_secs(1), |_, x| got |= x.seq == i as u32).unwrap_or(0) == 0 && !got {
+        let mut got = None;
+        while got.is_none() {
+            let n = sub
+                .wait_and_drain(Duration::from_secs(1), |s, x| {
+                    if x.seq == i as u32 {
+                        got = Some((*s, now_ns()));
+                    }
+                })
+                .unwrap_or(0);
+            if n == 0 && got.is_none() {
                 break;
             }
         }
-        let _ = h.record(t.elapsed().as_nanos() as u64);
+        let _ = h.whole.record(t.elapsed().as_nanos() as u64);
+        if let Some((s, received_ns)) = got {
+            let _ = h.to_read.record(s.origin_ns.saturating_sub(written_ns));
+            let _ = h.to_publish.record(s.publish_ns.saturating_sub(s.origin_ns));
+            let _ = h.to_received.record(received_ns.saturating_sub(s.publish_ns));
+        }
         let pause = Duration::from_millis(1).saturating_sub(t.elapsed());
         std::thread::sleep(pause);
     }
@@ -121,5 +147,9 @@ fn main() {
         std::process::exit(2);
     }
     report("pty hop (master -> slave)", &pty_only());
-    report("serial-ingress hop", &ingress());
+    let h = ingress();
+    report("serial-ingress hop", &h.whole);
+    report("  write -> read (pty, tokio)", &h.to_read);
+    report("  read -> publish (decode)", &h.to_publish);
+    report("  publish -> received (bus)", &h.to_received);
 }
