@@ -586,6 +586,14 @@ mod tests {
 
     /// The real engine, the default model (installed by `make test`; its
     /// absence fails the test rather than skipping it).
+    /// The real-engine tests measure time: one at a time, or they slow each
+    /// other down on two cores.
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+        ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     fn real_engine() -> LlamaEngine {
         let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/SmolLM2-135M-Instruct.Q4_1.gguf");
         assert!(model.is_file(), "{} missing: make model", model.display());
@@ -602,6 +610,7 @@ mod tests {
     /// the fallback answer), long before the whole answer would have taken.
     #[test]
     fn the_real_engine_gives_up_mid_generation_when_the_deadline_passes() {
+        let _one = one_at_a_time();
         let mut e = real_engine();
         let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning)
             .into_iter()
@@ -611,6 +620,9 @@ mod tests {
         let g = hybridnav_advice::grammar(&t, None);
         let far = Instant::now() + Duration::from_secs(30);
         e.warm(&p.prefix).unwrap();
+        // Once, so that every timed call below starts from the same KV: the
+        // prefix and this tail (which the engine then reuses).
+        e.answer(&p.prefix, &p.tail, &g.prefill, &g.rest, far).unwrap();
         // Whole answers, warm: how long the evaluation and the generation take.
         let whole = e.answer(&p.prefix, &p.tail, &g.prefill, &g.rest, far).unwrap();
         assert!(whole.generated >= 3, "{whole:?}");
@@ -637,6 +649,7 @@ mod tests {
     fn a_tail_that_starts_like_the_last_one_reuses_its_tokens_and_ranks_the_same() {
         use hybridnav_advice::{Example, prompt_with};
         use hybridnav_protocol::{Policy, Situation};
+        let _one = one_at_a_time();
         let all = hybridnav_advice::samples::all(Policy::QLearning);
         let of = |s: Situation| all.iter().find(|t| t.situation() == s).unwrap().clone();
         let (risk, speed) = (of(Situation::HighRiskAvoidance), of(Situation::AdaptiveSpeed));
