@@ -11,8 +11,13 @@
 # which ggml's quantised kernels use — not the plain armv8-a that llama-cpp-sys-2
 # pins for cross builds: deploy/pi-toolchain.cmake sets GGML_CPU_ARM_ARCH.
 #
+# Then packages them for arm64 with cargo-deb (installed into ~/.cargo/bin when
+# missing; the metadata is in services/hybridnav/Cargo.toml) and checks the
+# package's contents (scripts/check-deb.sh).
+#
 # Output: target/pi/aarch64-unknown-linux-gnu/release/{serial-ingress,
-# prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen}.
+# prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen} and
+# target/pi/debian/hybridnav_<version>_arm64.deb.
 # Environment: CARGO_BUILD_JOBS (default 2).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -31,3 +36,10 @@ unset RUSTFLAGS CARGO_BUILD_TARGET
 /usr/bin/cargo build --release --target "$target" -Zbuild-std=std,panic_abort \
     -p serial-ingress -p prompt-builder -p llm-worker -p feedback-evaluator -p hybridnav -p loadgen
 ls -l "$CARGO_TARGET_DIR/$target/release/"{serial-ingress,prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen}
+# The package (cargo-deb is a cargo subcommand built for the host).
+if ! command -v cargo-deb >/dev/null; then
+    "$HOME/.cargo/bin/cargo" install cargo-deb --locked --version 3.8.0
+fi
+deb=$(cargo deb -p hybridnav --target "$target" --no-build --no-strip | tail -n 1)
+"$root/scripts/check-deb.sh" "$deb"
+ls -l "$deb"
