@@ -270,36 +270,10 @@ fn layer<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
     }
 }
 
-/// [`layer`] for `N` inputs known at compile time: the inputs stay in FPU
-/// registers, rows go four at a time (four sums in flight, one loop trip per
-/// four rows), so each weight costs one load and one multiply-accumulate
-/// (`VLDR` + chained `VMLA`, which rounds the product before the add, as
-/// `acc += w * x` does on the host). Each sum keeps its own order.
+/// [`layer`] for `N` inputs known at compile time: see [`rows`].
 #[inline(always)]
 fn dense<const N: usize, const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-    let Some((xs, _)) = x.split_first_chunk::<N>() else { return };
-    let (rows, _) = w.as_chunks::<N>();
-    let (quads, rest) = rows.as_chunks::<4>();
-    let (b_quads, b_rest) = b.as_chunks::<4>();
-    let (y_quads, y_rest) = y.as_chunks_mut::<4>();
-    for ((r, bq), yq) in quads.iter().zip(b_quads).zip(y_quads.iter_mut()) {
-        let mut acc = *bq;
-        for i in 0..N {
-            for k in 0..4 {
-                acc[k] += r[k][i] * xs[i];
-            }
-        }
-        for k in 0..4 {
-            yq[k] = act::<RELU>(acc[k]);
-        }
-    }
-    for ((row, bo), yo) in rest.iter().zip(b_rest).zip(y_rest.iter_mut()) {
-        let mut acc = *bo;
-        for i in 0..N {
-            acc += row[i] * xs[i];
-        }
-        *yo = act::<RELU>(acc);
-    }
+    rows::<N, N, false, RELU>(w, b, x, 0, y);
 }
 
 /// Inputs before the previous action's one-hot.
@@ -328,29 +302,48 @@ fn one_hot(x: &[f32; DQN_INPUTS]) -> Option<usize> {
 /// the next layer's sums nor the argmax can tell apart).
 #[inline(always)]
 fn dense_one_hot<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32; DQN_INPUTS], k: usize, y: &mut [f32]) {
-    let Some((xs, _)) = x.split_first_chunk::<DENSE_INPUTS>() else { return };
-    let (rows, _) = w.as_chunks::<DQN_INPUTS>();
+    rows::<DQN_INPUTS, DENSE_INPUTS, true, RELU>(w, b, x, DENSE_INPUTS + k.min(N_ACTIONS - 1), y);
+}
+
+/// The kernel of [`dense`] and [`dense_one_hot`]: rows of `STRIDE` weights,
+/// of which the first `N` multiply the inputs in order and, with `HOT`, the
+/// one at `hot` is added last (its input is 1). `N`, `STRIDE` and `HOT` are
+/// known at compile time, so the inputs stay in FPU registers; rows go four at
+/// a time (four sums in flight, one loop trip per four rows), so each weight
+/// costs one load and one multiply-accumulate (`VLDR` + chained `VMLA`, which
+/// rounds the product before the add, as `acc += w * x` does on the host).
+/// Each sum keeps its own order.
+#[inline(always)]
+fn rows<const STRIDE: usize, const N: usize, const HOT: bool, const RELU: bool>(
+    w: &[f32],
+    b: &[f32],
+    x: &[f32],
+    hot: usize,
+    y: &mut [f32],
+) {
+    let Some((xs, _)) = x.split_first_chunk::<N>() else { return };
+    let (rows, _) = w.as_chunks::<STRIDE>();
     let (quads, rest) = rows.as_chunks::<4>();
     let (b_quads, b_rest) = b.as_chunks::<4>();
     let (y_quads, y_rest) = y.as_chunks_mut::<4>();
-    let hot = DENSE_INPUTS + k.min(N_ACTIONS - 1);
+    let last = |acc: f32, row: &[f32; STRIDE]| if HOT { acc + row[hot] } else { acc };
     for ((r, bq), yq) in quads.iter().zip(b_quads).zip(y_quads.iter_mut()) {
         let mut acc = *bq;
-        for i in 0..DENSE_INPUTS {
+        for i in 0..N {
             for k in 0..4 {
                 acc[k] += r[k][i] * xs[i];
             }
         }
         for k in 0..4 {
-            yq[k] = act::<RELU>(acc[k] + r[k][hot]);
+            yq[k] = act::<RELU>(last(acc[k], &r[k]));
         }
     }
     for ((row, bo), yo) in rest.iter().zip(b_rest).zip(y_rest.iter_mut()) {
         let mut acc = *bo;
-        for i in 0..DENSE_INPUTS {
+        for i in 0..N {
             acc += row[i] * xs[i];
         }
-        *yo = act::<RELU>(acc + row[hot]);
+        *yo = act::<RELU>(last(acc, row));
     }
 }
 
