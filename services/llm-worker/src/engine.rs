@@ -5,9 +5,9 @@
 //! ends: the part before is the same for every request of a (situation,
 //! policy, correction) and its KV state is computed once, snapshotted
 //! (`state_seq_get`), and restored (`state_seq_set`) when that prefix comes
-//! back — or simply kept when the same prefix is asked twice in a row. The
-//! snapshot is taken again after each request's tail, so it also holds the
-//! last tail of that prefix: a new tail is evaluated only from the first
+//! back — or simply kept when the same prefix is asked twice in a row. When
+//! another prefix takes the KV, the snapshot is taken again with the last tail
+//! of the prefix it replaces, so it also holds that tail: a new tail is evaluated only from the first
 //! token where it differs from that one (a tail opens with the retrieved
 //! examples, which similar situations share; llama.cpp's server reuses a
 //! common prompt start the same way). So per request only the tail's new part
@@ -382,8 +382,8 @@ impl LlamaEngine {
             self.hits += 1;
             return Ok((n, keep, true));
         }
+        self.keep_current();
         self.ctx.clear_kv_cache();
-        self.current = None;
         if let Some(c) = self.cache.get(rendered) {
             let (n, keep) = (c.tokens, reusable(&c.tail, tail));
             let restored = self
@@ -410,20 +410,25 @@ impl LlamaEngine {
         Ok((tokens.len(), 0, false))
     }
 
-    /// Sequence 0 now holds the prefix and all of `tail`: keeps that state as
-    /// the prefix's (a few MB of KV copied, ~1–2 ms for SmolLM2), so that the
-    /// next request with this prefix starts from this tail's tokens even when
-    /// other prefixes came in between.
-    fn keep_tail(&mut self, rendered: &str, tail: &[LlamaToken]) -> Result<(), EngineError> {
-        if let Some(c) = self.current.as_mut() {
-            c.tail = tail.to_vec();
+    /// Before another prefix takes sequence 0: keeps what it holds — the
+    /// current prefix and its last tail, without the generated tokens after
+    /// them — as that prefix's snapshot (a few MB of KV copied, ~1–2 ms for
+    /// SmolLM2), so that its next request starts from that tail's tokens even
+    /// when other prefixes came in between. Taken once per switch, not once
+    /// per request. A failed copy leaves the older snapshot, which its own
+    /// `tail` still describes.
+    fn keep_current(&mut self) {
+        let Some(c) = self.current.take() else { return };
+        let end = (c.tokens + c.tail.len()) as u32;
+        if self.ctx.kv_cache_seq_rm(0, Some(end), None).is_err() {
+            return;
         }
-        let state = self.ctx.state_seq_get(0, LlamaStateSeqFlags::empty()).map_err(llama)?;
-        if let Some(c) = self.cache.get_mut(rendered) {
-            c.state = state;
-            c.tail = tail.to_vec();
+        if let (Ok(state), Some(kept)) =
+            (self.ctx.state_seq_get(0, LlamaStateSeqFlags::empty()), self.cache.get_mut(&c.prefix))
+        {
+            kept.state = state;
+            kept.tail = c.tail;
         }
-        Ok(())
     }
 }
 
@@ -458,7 +463,9 @@ impl LlamaEngine {
         let t_tail = Instant::now();
         self.decode(todo, n_prefix + reused, true, Some((deadline, started)))?;
         self.cost.tail(t_tail.elapsed().as_micros() as f64 / todo.len() as f64);
-        self.keep_tail(rp, tail)?;
+        if let Some(c) = self.current.as_mut() {
+            c.tail = tail.to_vec();
+        }
         Ok((n_prefix, reused, cached))
     }
 }
@@ -514,7 +521,7 @@ impl Engine for LlamaEngine {
         Ok(Generation {
             text: String::from_utf8_lossy(&text).into_owned(),
             prompt_tokens: n_prefix + tail_tokens.len(),
-            cached_tokens: if cached { n_prefix } else { 0 } + reused,
+            cached_tokens: (if cached { n_prefix } else { 0 }) + reused,
             generated,
             elapsed: started.elapsed(),
         })
@@ -557,7 +564,7 @@ impl Engine for LlamaEngine {
             logprobs,
             margin,
             prompt_tokens: n_prefix + tail_tokens.len(),
-            cached_tokens: if cached { n_prefix } else { 0 } + reused,
+            cached_tokens: (if cached { n_prefix } else { 0 }) + reused,
             elapsed: started.elapsed(),
         }))
     }
