@@ -264,6 +264,11 @@ impl Selection {
     }
 }
 
+/// The firmware network's choice on `s`: the argmax of its outputs, as the MCU takes it.
+fn greedy(mlp: &Mlp, s: &[f32; DQN_INPUTS]) -> Action {
+    hybridnav_firmware::qlearning::argmax(&mlp.forward(s)).0
+}
+
 /// Seeds of the selection episodes: a stream of their own, apart from the
 /// training episodes' (`episode_seed(seed, episode)`).
 const SELECTION_SEED_SALT: u64 = 0x5e1e_c7ed_0000_0000;
@@ -287,7 +292,7 @@ fn score(
             let mut view = View::start(&mut world, ctx.ccfg.sensors);
             let mut prev = Action::Stop;
             for _ in 0..timeout_steps {
-                let a = hybridnav_firmware::qlearning::argmax(&actor.forward(&view.inputs(prev))).0;
+                let a = greedy(actor, &view.inputs(prev));
                 match agent_step(&mut world, &mut view, a, ctx).1 {
                     Some(Outcome::Success) => successes += 1,
                     Some(Outcome::Collision) => collisions += 1,
@@ -459,7 +464,7 @@ struct Teacher {
 
 impl Teacher {
     fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
-        hybridnav_firmware::qlearning::argmax(&self.mlp.forward(s)).0
+        greedy(&self.mlp, s)
     }
 
     /// The teacher's action in `world` as `view` sees it after `prev`.
@@ -560,7 +565,7 @@ impl Learner {
 
     /// The actor's greedy action on `s`.
     fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
-        hybridnav_firmware::qlearning::argmax(&self.actor.forward(s)).0
+        greedy(&self.actor, s)
     }
 
     /// One update on `batch`; copies the target and the actor when due.
