@@ -61,6 +61,14 @@ enum Wait {
 const SPIN: Duration = Duration::from_micros(50);
 
 impl Wait {
+    const ALL: [Wait; 4] = [Wait::Event, Wait::Semaphore, Wait::Poll, Wait::Spin];
+
+    /// The service type this way of waiting runs on.
+    fn semaphore(self) -> bool {
+        self == Wait::Semaphore
+    }
+
+    /// The echo process's role (`HYBRIDNAV_BENCH_ROLE`).
     fn role(self) -> &'static str {
         match self {
             Wait::Event => "iox-echo",
@@ -135,10 +143,12 @@ fn report(name: &str, h: &Histogram<u64>) {
 }
 
 fn iox(child_cpu: usize, wait: Wait) -> Histogram<u64> {
-    match wait {
-        Wait::Semaphore => iox_on::<SemaphoreSvc>(child_cpu, wait),
-        _ => iox_on::<Svc>(child_cpu, wait),
-    }
+    if wait.semaphore() { iox_on::<SemaphoreSvc>(child_cpu, wait) } else { iox_on::<Svc>(child_cpu, wait) }
+}
+
+/// The echo side of [`iox`], on the same service type.
+fn echo(ns: &str, wait: Wait) {
+    if wait.semaphore() { echo_iox::<SemaphoreSvc>(ns, wait) } else { echo_iox::<Svc>(ns, wait) }
 }
 
 fn iox_on<S: BusService>(child_cpu: usize, wait: Wait) -> Histogram<u64> {
@@ -212,24 +222,13 @@ fn main() {
     if let Some(cpu) = std::env::var("HYBRIDNAV_BENCH_CPU").ok().and_then(|c| c.parse().ok()) {
         pin(cpu);
     }
-    match std::env::var("HYBRIDNAV_BENCH_ROLE").as_deref() {
-        Ok("iox-echo") => {
-            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Event);
-        }
-        Ok("iox-sem-echo") => {
-            return echo_iox::<SemaphoreSvc>(
-                &std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(),
-                Wait::Semaphore,
-            );
-        }
-        Ok("iox-poll") => {
-            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Poll);
-        }
-        Ok("iox-spin") => {
-            return echo_iox::<Svc>(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default(), Wait::Spin);
-        }
-        Ok("uds-echo") => return echo_uds(&std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default()),
-        _ => {}
+    let role = std::env::var("HYBRIDNAV_BENCH_ROLE").unwrap_or_default();
+    let arg = std::env::var("HYBRIDNAV_BENCH_ARG").unwrap_or_default();
+    if role == "uds-echo" {
+        return echo_uds(&arg);
+    }
+    if let Some(w) = Wait::ALL.into_iter().find(|w| w.role() == role) {
+        return echo(&arg, w);
     }
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     pin(0);
