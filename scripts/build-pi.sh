@@ -33,9 +33,9 @@ export "CC_$t=aarch64-linux-gnu-gcc" "CXX_$t=aarch64-linux-gnu-g++" "AR_$t=aarch
 export "CMAKE_TOOLCHAIN_FILE_$t=$root/deploy/pi-toolchain.cmake"
 export "BINDGEN_EXTRA_CLANG_ARGS_$t=--sysroot=/usr/aarch64-linux-gnu"
 unset RUSTFLAGS CARGO_BUILD_TARGET
-/usr/bin/cargo build --release --target "$target" -Zbuild-std=std,panic_abort \
-    -p serial-ingress -p prompt-builder -p llm-worker -p feedback-evaluator -p hybridnav -p loadgen
-ls -l "$CARGO_TARGET_DIR/$target/release/"{serial-ingress,prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen}
+bins=(serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav loadgen)
+/usr/bin/cargo build --release --target "$target" -Zbuild-std=std,panic_abort "${bins[@]/#/--package=}"
+(cd "$CARGO_TARGET_DIR/$target/release" && ls -l "${bins[@]}")
 # The package (cargo-deb is a cargo subcommand built for the host).
 if ! command -v cargo-deb >/dev/null; then
     "$HOME/.cargo/bin/cargo" install cargo-deb --locked --version 3.8.0
