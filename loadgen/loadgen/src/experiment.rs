@@ -94,11 +94,12 @@ impl Ablation {
 /// Flags of `loadgen experiment`.
 #[derive(Args, Debug, Clone)]
 pub struct ExperimentArgs {
-    /// Training and tuning maps (comma-separated YAML paths): they train the
+    /// Training and tuning maps (comma-separated YAML paths, or folders of
+    /// them such as `loadgen gen-maps`'s): they train the
     /// Q-table and fill the stores, and are never measured.
     #[arg(long, value_delimiter = ',', default_value = TRAIN_MAPS)]
     train_maps: Vec<PathBuf>,
-    /// Measured maps; start and goal from their .start_goal files.
+    /// Measured maps (YAML paths or folders); start and goal from their .start_goal files.
     #[arg(long, value_delimiter = ',', default_value = MEASURED_MAPS)]
     maps: Vec<PathBuf>,
     /// Methods.
@@ -988,6 +989,8 @@ fn plots(a: &ExperimentArgs, cells: &BTreeMap<String, Cell>, curve: &Curves) -> 
 
 /// Runs the experiment.
 pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
+    a.maps = crate::gen_maps::expand(&a.maps)?;
+    a.train_maps = crate::gen_maps::expand(&a.train_maps)?;
     a.apply_quick();
     if a.maps.is_empty() {
         bail!("--maps is empty: nothing to measure");

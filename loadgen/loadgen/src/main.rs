@@ -15,6 +15,8 @@
 //! * `loadgen oracle`: agreement and regret per situation from decision files.
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
+//! * `loadgen train-dqn`: trains the firmware's DQN (docs/dqn.md); `loadgen
+//!   gen-maps`: BARN-style training worlds for it.
 
 mod bench_llm;
 mod calibrate;
@@ -22,6 +24,7 @@ mod corrupt;
 mod decisions;
 mod demo;
 mod experiment;
+mod gen_maps;
 mod latency;
 mod link;
 mod oracle;
@@ -57,6 +60,8 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Train the firmware's DQN in the simulator and write its blob.
     TrainDqn(train_dqn::TrainDqnArgs),
+    /// Generate BARN-style training worlds (cellular automaton + path check).
+    GenMaps(gen_maps::GenMapsArgs),
     /// Summarise oracle-labelled decisions (`sim --oracle --decisions` files):
     /// agreement and regret per situation, and the margin calibration they give.
     Oracle(OracleArgs),
@@ -246,6 +251,10 @@ struct ReplayArgs {
     /// Seed of the damage.
     #[arg(long, default_value_t = 1)]
     corrupt_seed: u64,
+    /// How long the services loadgen starts may take to load and warm the
+    /// model (e.g. `120s`, `20min` under emulation).
+    #[arg(long, default_value = "120s", value_parser = humantime::parse_duration)]
+    ready_timeout: std::time::Duration,
 }
 
 /// The service config: the given file, or the defaults. A relative model path
@@ -379,6 +388,7 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
         work_dir: dir,
         corrupt: a.corrupt.as_deref().map(|c| corrupt::Corruption::parse(c, a.corrupt_seed)).transpose()?,
         default_budgets: a.budgets.is_empty(),
+        ready_timeout: a.ready_timeout,
     };
     let r = replay::run(&o)?;
     if let Some(p) = &a.report_json {
@@ -485,6 +495,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Experiment(a) => experiment::run(a),
         Command::TrainDqn(a) => train_dqn::run(a),
+        Command::GenMaps(a) => gen_maps::run(a),
         Command::Oracle(a) => cmd_oracle(a),
         Command::BenchLlm(a) => {
             let rows = bench_llm::run(&a)?;

@@ -12,6 +12,7 @@
 //! |---|---|
 //! | [`geom`] | points, poses, angle wrapping (world frame: x right, y up, θ CCW) |
 //! | [`map`] | map YAML + PGM/PNG → [`map::OccupancyGrid`]; `.start_goal` files |
+//! | [`generate`] | BARN-style worlds from a seed (cellular automaton + path check), for training |
 //! | [`robot`] | body, wheels (first-order lag), exact arc integration |
 //! | [`sensors`] | three ToF cones, Amanatides–Woo ray casting, ray–disc, noise, dropouts |
 //! | [`movers`] | the dynamic scenario's moving discs |
@@ -37,6 +38,7 @@
 #![deny(missing_docs)]
 
 pub mod collision;
+pub mod generate;
 pub mod geom;
 pub mod map;
 pub mod metrics;

@@ -100,7 +100,7 @@ pub enum MapError {
 }
 
 impl MapError {
-    fn in_file(self, path: &Path) -> MapError {
+    pub(crate) fn in_file(self, path: &Path) -> MapError {
         MapError::InFile { path: path.to_path_buf(), error: Box::new(self) }
     }
 }
