@@ -163,7 +163,7 @@ impl Default for TrainConfig {
             epsilon_end: 0.05,
             epsilon_decay_share: 0.6,
             timeout_s: 60.0,
-            name: "dqn-trained-v2".into(),
+            name: "dqn-trained-v3".into(),
             teacher: None,
             teacher_episodes: 0,
             teacher_epsilon: 0.1,

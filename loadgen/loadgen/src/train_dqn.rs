@@ -1,5 +1,6 @@
-//! `loadgen train-dqn`: trains the firmware's DQN in the simulator on the
-//! training maps (static and dynamic worlds alternating) with
+//! `loadgen train-dqn`: trains the firmware's DQN in the simulator on
+//! BARN-style generated worlds and the training maps (static and dynamic
+//! worlds alternating) with
 //! `hybridnav-dqn`, and writes the firmware blob, the per-episode log and the
 //! learning curve (success and mean return per block of episodes).
 
@@ -16,9 +17,20 @@ use std::time::Instant;
 /// Flags of `loadgen train-dqn`.
 #[derive(Args, Debug, Clone)]
 pub struct TrainDqnArgs {
-    /// Training maps (comma-separated YAML paths); never the measured ones.
+    /// Training maps (comma-separated YAML paths, or folders of them, e.g.
+    /// `loadgen gen-maps`'s); never the measured ones.
     #[arg(long, value_delimiter = ',', default_value = TRAIN_MAPS)]
     maps: Vec<PathBuf>,
+    /// BARN-style worlds generated for training (`hybridnav_sim::generate`,
+    /// the worlds `loadgen gen-maps` writes), placed before the `--maps`; 0: none.
+    #[arg(long, default_value_t = 200)]
+    generated: u64,
+    /// Seed of the first generated world (world k has seed `generated_seed + k`).
+    #[arg(long, default_value_t = 1000)]
+    generated_seed: u64,
+    /// The blob's name (in its header).
+    #[arg(long, default_value = "dqn-trained-v3")]
+    name: String,
     /// Training episodes (cycling over maps × {static, dynamic}).
     #[arg(long, default_value_t = 2000)]
     episodes: usize,
@@ -83,12 +95,22 @@ pub struct TrainDqnArgs {
 }
 
 /// Runs the training.
-pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
+pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let mut worlds = Vec::new();
+    a.maps = crate::gen_maps::expand(&a.maps)?;
+    let mut grids = Vec::new();
+    for seed in a.generated_seed..a.generated_seed + a.generated {
+        let g = hybridnav_sim::generate::barn_like(seed)?;
+        grids.push((g.grid, g.start_goal.start, g.start_goal.goal));
+    }
     for map in &a.maps {
-        let grid = Arc::new(OccupancyGrid::load(map).with_context(|| format!("cannot load map {}", map.display()))?);
+        let grid = OccupancyGrid::load(map).with_context(|| format!("cannot load map {}", map.display()))?;
         let (start, goal) = start_goal(map, None, None)?;
+        grids.push((grid, start, goal));
+    }
+    let mut worlds = Vec::new();
+    for (grid, start, goal) in grids {
+        let grid = Arc::new(grid);
         for scenario in [Scenario::Static, Scenario::Dynamic] {
             let cfg = WorldConfig { timeout_s: a.timeout_s, ..WorldConfig::default() };
             worlds.push(
@@ -114,6 +136,7 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
         dagger: a.dagger,
         select_every: a.select_every,
         select_episodes: a.select_episodes,
+        name: a.name.clone(),
         ..TrainConfig::default()
     };
     let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
@@ -146,7 +169,7 @@ pub fn run(a: TrainDqnArgs) -> anyhow::Result<()> {
     write_json(
         &stem.with_extension("json"),
         &serde_json::json!({
-            "config": cfg, "maps": a.maps, "wall_time_s": wall_s, "updates": trained.updates,
+            "config": cfg, "maps": a.maps, "generated": a.generated, "generated_seed": a.generated_seed, "wall_time_s": wall_s, "updates": trained.updates,
             "transitions": trained.transitions, "demonstrations": trained.demonstrations, "labelled": trained.labelled, "blob_bytes": trained.blob.len(),
             "selection": trained.selection, "chosen_after": trained.chosen_after,
             "blocks": blocks, "episodes": trained.episodes,
