@@ -10,6 +10,12 @@
 //! postcard, the bus write), publish → received (the bus hop and the
 //! subscriber's wake-up).
 //!
+//! The ingress hop runs twice: with normal scheduling, then with
+//! serial-ingress under `SCHED_FIFO` 10 (`serial.realtime_priority`) and the
+//! bench's receiving thread at the same priority (a consumer that wants the
+//! hop short runs so too). The second is skipped, and says so, where this
+//! process may not take real-time priority (no `CAP_SYS_NICE`).
+//!
 //! Run: `cargo bench -p hybridnav-benches --bench serial_hop` (`make bench`).
 use hdrhistogram::Histogram;
 use hybridnav_bus::{Bus, Subscriber, now_ns, topic};
@@ -46,19 +52,25 @@ struct Hops {
     to_received: Histogram<u64>,
 }
 
-fn ingress() -> Hops {
+/// Real-time priority of the second run (serial-ingress and the receiver).
+const FIFO_PRIORITY: u8 = 10;
+
+fn ingress(realtime: bool) -> Hops {
     let bin = default_bin_dir().join("serial-ingress");
     let dir = tempfile::tempdir().expect("dir");
     let mut cfg = Config::default();
     cfg.bus.namespace = unique_namespace("bench-ingress");
     cfg.bus.heartbeat_ms = 200;
     let cfg_path = dir.path().join("c.toml");
-    std::fs::write(&cfg_path, toml_of(&cfg)).expect("config");
+    let priority = if realtime { FIFO_PRIORITY } else { 0 };
+    std::fs::write(&cfg_path, toml_of(&cfg, priority)).expect("config");
     let pty = Pty::new().expect("pty");
     let mut child =
         Command::new(&bin).arg("--config").arg(&cfg_path).args(["--port", pty.path()]).spawn().expect("spawn");
     let mut m = Monitor::new(&cfg, "bench-ingress-mon").expect("monitor");
     assert!(m.wait_for("serial-ingress", Duration::from_secs(10), |c| !c.is_empty()).expect("poll"));
+    let got = m.counters("serial-ingress").get("realtime_priority").copied().unwrap_or(0);
+    assert_eq!(got, u64::from(priority), "serial-ingress did not get the priority asked for");
     let bus = Bus::open("bench-ingress-sub", &cfg.bus).expect("bus");
     let sub: Subscriber<topic::Telemetry> = bus.subscriber().expect("sub");
     let mut link = Link::open(&pty).expect("link");
@@ -95,10 +107,10 @@ fn ingress() -> Hops {
     h
 }
 
-fn toml_of(c: &Config) -> String {
+fn toml_of(c: &Config, realtime_priority: u8) -> String {
     // The harness writes configs the same way; a bench need not pull toml in.
     format!(
-        "[bus]\nnamespace = \"{}\"\nheartbeat_ms = {}\n[llm]\nfallback_only = true\n",
+        "[bus]\nnamespace = \"{}\"\nheartbeat_ms = {}\n[serial]\nrealtime_priority = {realtime_priority}\n[llm]\nfallback_only = true\n",
         c.bus.namespace, c.bus.heartbeat_ms
     )
 }
@@ -147,8 +159,22 @@ fn main() {
         std::process::exit(2);
     }
     report("pty hop (master -> slave)", &pty_only());
-    let h = ingress();
-    report("serial-ingress hop", &h.whole);
+    print_hops("serial-ingress hop", &ingress(false));
+    // In a thread of its own, so the policy stays with it.
+    let fifo = std::thread::spawn(|| match hybridnav_service::realtime(FIFO_PRIORITY) {
+        Ok(()) => Some(ingress(true)),
+        Err(e) => {
+            println!("serial-ingress hop, SCHED_FIFO {FIFO_PRIORITY}: skipped ({e}: needs CAP_SYS_NICE)");
+            None
+        }
+    });
+    if let Some(h) = fifo.join().expect("the SCHED_FIFO run panicked") {
+        print_hops(&format!("serial-ingress hop, SCHED_FIFO {FIFO_PRIORITY}"), &h);
+    }
+}
+
+fn print_hops(name: &str, h: &Hops) {
+    report(name, &h.whole);
     report("  write -> read (pty, tokio)", &h.to_read);
     report("  read -> publish (decode)", &h.to_publish);
     report("  publish -> received (bus)", &h.to_received);

@@ -1,6 +1,6 @@
 //! The systemd units in `deploy/systemd/`: supervised for liveness, hardened,
 //! and only serial-ingress may open a device; `systemd-analyze`'s offline
-//! security score must stay "SAFE" (below 2.0). `make deps` installs
+//! security score must stay below 2.0 ("SAFE" or "OK"). `make deps` installs
 //! systemd-analyze (Debian's `systemd`; no systemd init is needed).
 
 use hybridnav_e2e::root;

@@ -193,6 +193,45 @@ impl Every {
     }
 }
 
+/// Puts the calling thread — and the threads it starts afterwards — under
+/// the real-time `SCHED_FIFO` policy at `priority` (1–99; 0 leaves the
+/// scheduling alone). A woken FIFO thread preempts every normal one, so a
+/// short I/O hop is not kept waiting behind a busy core (serial-ingress:
+/// docs/benchmarks.md *The serial hop under load*). Needs `CAP_SYS_NICE` or an
+/// `RLIMIT_RTPRIO` of at least `priority` (the unit's `LimitRTPRIO=`).
+///
+/// nix wraps no `sched_setscheduler`, hence the one `libc` call.
+///
+/// # Errors
+/// The OS error (`EPERM` without the right, `EINVAL` for a bad priority).
+pub fn realtime(priority: u8) -> std::io::Result<()> {
+    if priority == 0 {
+        return Ok(());
+    }
+    let param = libc::sched_param { sched_priority: i32::from(priority) };
+    // SAFETY: `param` is a valid, initialised sched_param that outlives the
+    // call; pid 0 is the calling thread. The call reads nothing else.
+    let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if r == 0 { Ok(()) } else { Err(std::io::Error::last_os_error()) }
+}
+
+/// The calling thread's `SCHED_FIFO` priority, 0 when it runs under another
+/// policy (for the heartbeat).
+pub fn realtime_priority() -> u8 {
+    // SAFETY: plain queries of the calling thread (pid 0); `param` is written
+    // by the kernel before it is read.
+    unsafe {
+        if libc::sched_getscheduler(0) != libc::SCHED_FIFO {
+            return 0;
+        }
+        let mut param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_getparam(0, &mut param) != 0 {
+            return 0;
+        }
+        u8::try_from(param.sched_priority).unwrap_or(0)
+    }
+}
+
 /// Resident memory of this process in KiB (`memory-stats`: VmRSS on Linux),
 /// 0 when unknown.
 pub fn rss_kb() -> u64 {
@@ -202,6 +241,28 @@ pub fn rss_kb() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn realtime_scheduling_is_taken_where_permitted_and_reported() {
+        // In a thread of its own: the policy must not leak into other tests.
+        std::thread::spawn(|| {
+            assert_eq!(realtime_priority(), 0);
+            realtime(0).unwrap();
+            assert_eq!(realtime_priority(), 0, "priority 0 changed the policy");
+            match realtime(7) {
+                Ok(()) => assert_eq!(realtime_priority(), 7),
+                // Not permitted here (no CAP_SYS_NICE, RLIMIT_RTPRIO 0): the
+                // error says so and nothing changed.
+                Err(e) => {
+                    assert_eq!(e.raw_os_error(), Some(libc::EPERM), "{e}");
+                    assert_eq!(realtime_priority(), 0);
+                }
+            }
+            assert!(realtime(100).is_err(), "priority 100 is out of SCHED_FIFO's range");
+        })
+        .join()
+        .unwrap();
+    }
 
     #[test]
     fn resident_memory_is_read_and_follows_what_the_process_touches() {

@@ -18,6 +18,10 @@
 //! * **Recording** (`--record FILE.mcap` or `serial.record`): both directions,
 //!   frame by frame, with receive/send timestamps, in the capture format of
 //!   `hybridnav-capture`.
+//! * **Scheduling**: with `serial.realtime_priority` > 0 it runs under
+//!   `SCHED_FIFO` (best effort), so a frame is read as soon as it arrives even
+//!   with the model on every core; the heartbeat's `realtime_priority` says
+//!   whether it got it.
 //! * Counters go out in the service heartbeat every `bus.heartbeat_ms`.
 
 use anyhow::Context;
@@ -241,6 +245,7 @@ impl Ingress {
             ("reconnects", c.reconnects),
             ("bus_undelivered", undelivered),
             ("bus_lost", self.advice.lost() + c.bus_errors),
+            ("realtime_priority", u64::from(hybridnav_service::realtime_priority())),
         ];
         let s = if self.connected { state::OK } else { state::DEGRADED };
         self.health.beat(s, &counters);
@@ -440,6 +445,13 @@ fn main() -> anyhow::Result<()> {
     let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "serial-ingress");
     tracing::info!(config = %source, "configuration");
+    // Before the runtime: the threads it starts inherit the policy.
+    let priority = cfg.serial.realtime_priority;
+    match hybridnav_service::realtime(priority) {
+        Ok(()) if priority > 0 => info!(priority, "real-time scheduling (SCHED_FIFO)"),
+        Ok(()) => {}
+        Err(e) => warn!(priority, error = %e, "real-time scheduling refused; running with normal scheduling"),
+    }
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let r = rt.block_on(run(cfg, cli));
     if let Err(e) = &r {

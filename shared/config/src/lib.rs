@@ -72,6 +72,12 @@ pub struct SerialConfig {
     pub reconnect_max_ms: u64,
     /// Record both directions to this MCAP capture file; empty: off.
     pub record: String,
+    /// Run serial-ingress under the real-time `SCHED_FIFO` policy at this
+    /// priority (1–99), so a frame is read as soon as it arrives even when the
+    /// model keeps the cores busy; 0: normal scheduling. Best effort: without
+    /// the right (`CAP_SYS_NICE` or `LimitRTPRIO=`) it logs a warning and runs
+    /// normally. Default 0; the Pi deployment (deploy/hybridnav.toml) sets 10.
+    pub realtime_priority: u8,
 }
 
 impl Default for SerialConfig {
@@ -82,6 +88,7 @@ impl Default for SerialConfig {
             reconnect_min_ms: 100,
             reconnect_max_ms: 5_000,
             record: String::new(),
+            realtime_priority: 0,
         }
     }
 }
@@ -500,6 +507,7 @@ impl Config {
         range("serial.baud", self.serial.baud, 1_200, 4_000_000)?;
         range("serial.reconnect_min_ms", self.serial.reconnect_min_ms, 1, 60_000)?;
         range("serial.reconnect_max_ms", self.serial.reconnect_max_ms, self.serial.reconnect_min_ms, 600_000)?;
+        range("serial.realtime_priority", self.serial.realtime_priority, 0, 99)?;
         range("prompt.deadline_ms", self.prompt.deadline_ms, 10, 60_000)?;
         range("prompt.retrieval_k", self.prompt.retrieval_k, 0, 16)?;
         check(!self.rag.path.is_empty(), "rag.path", || "must not be empty".into())?;
