@@ -10,7 +10,7 @@ export CARGO_TERM_COLOR ?= never
 # Where cargo puts the binaries (CARGO_TARGET_DIR when set).
 BIN := $(or $(CARGO_TARGET_DIR),target)/debug
 
-.PHONY: help deps model build test lint fmt demo bench bench-llm soak firmware firmware-qemu flash pi experiment experiment-quick train-dqn readme-check clean
+.PHONY: help deps model build test lint fmt demo bench bench-llm soak firmware firmware-qemu flash pi pi-emulated experiment experiment-quick train-dqn readme-check clean
 
 help:
 	@echo "make demo           simulated robot + real services + local LLM, report in out/demo/"
@@ -24,7 +24,8 @@ help:
 	@echo "make experiment-quick  its smoke profile (a minute)"
 	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=2000)"
 	@echo "make flash          flash a NUCLEO-WB55 and show its defmt log (probe-rs; needs the board)"
-	@echo "make pi             cross-build the Pi 5's release binaries (aarch64, Cortex-A76) into target/pi/"
+	@echo "make pi             cross-build the Pi 5's release binaries (aarch64, Cortex-A76) and the .deb into target/pi/"
+	@echo "make pi-emulated    after make pi: the aarch64 services under qemu-aarch64 replay a capture (~15 min), out/pi-emulated/"
 	@echo "make readme-check   every command above from a clean clone, quick forms"
 
 deps:
@@ -98,6 +99,9 @@ flash:
 
 pi:
 	scripts/build-pi.sh
+
+pi-emulated: deps model
+	scripts/pi-emulated-replay.sh
 
 firmware-qemu:
 	firmware/scripts/qemu-test.sh

@@ -16,8 +16,9 @@
 # package's contents (scripts/check-deb.sh).
 #
 # Output: target/pi/aarch64-unknown-linux-gnu/release/{serial-ingress,
-# prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen} and
-# target/pi/debian/hybridnav_<version>_arm64.deb.
+# prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen},
+# the board ELF (firmware/scripts/build-board.sh, packaged for hybridnav-flash)
+# and target/pi/debian/hybridnav_<version>_arm64.deb.
 # Environment: CARGO_BUILD_JOBS (default 2).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -36,6 +37,9 @@ unset RUSTFLAGS CARGO_BUILD_TARGET
 bins=(serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav loadgen)
 /usr/bin/cargo build --release --target "$target" -Zbuild-std=std,panic_abort "${bins[@]/#/--package=}"
 (cd "$CARGO_TARGET_DIR/$target/release" && ls -l "${bins[@]}")
+# The board firmware of the same commit goes into the package too
+# (hybridnav-flash, deploy/README.md section 6): the firmware's own build.
+env -u CARGO_TARGET_DIR "$root/firmware/scripts/build-board.sh"
 # The package (cargo-deb is a cargo subcommand built for the host).
 if ! command -v cargo-deb >/dev/null; then
     "$HOME/.cargo/bin/cargo" install cargo-deb --locked --version 3.8.0

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Checks the Pi's Debian package (issue 14): arm64, every binary, unit and
-# config where deploy/README.md says, the maintainer script that creates the
+# config where deploy/README.md says, the board firmware (a 32-bit ARM ELF)
+# with its flashing helper and udev rule, the maintainer script that creates the
 # `hybridnav` user, and nothing enabled (no *.wants links). Exits non-zero on
 # the first thing missing. Usage: scripts/check-deb.sh PATH.deb
 set -euo pipefail
@@ -13,6 +14,8 @@ for p in \
     ./opt/hybridnav/bin/serial-ingress ./opt/hybridnav/bin/prompt-builder \
     ./opt/hybridnav/bin/llm-worker ./opt/hybridnav/bin/feedback-evaluator \
     ./opt/hybridnav/bin/hybridnav ./opt/hybridnav/bin/loadgen ./opt/hybridnav/bin/hybridnav-fetch-model \
+    ./opt/hybridnav/bin/hybridnav-flash ./opt/hybridnav/firmware/hybridnav-board-wb55.elf \
+    ./lib/udev/rules.d/69-hybridnav-stlink.rules \
     ./etc/hybridnav/hybridnav.toml ./etc/hybridnav/iceoryx2.toml \
     ./lib/systemd/system/hybridnav.target \
     ./lib/systemd/system/hybridnav-serial-ingress.service ./lib/systemd/system/hybridnav-prompt-builder.service \
@@ -33,4 +36,7 @@ for b in serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav l
     hdr=$(od -An -tx1 -N20 "$fs/opt/hybridnav/bin/$b" | tr -d ' \n')
     [ "${hdr:0:14}" = 7f454c46020101 ] && [ "${hdr:36:4}" = b700 ] || fail "$b is not an AArch64 ELF ($hdr)"
 done
+# The board firmware: ELF, 32-bit, little-endian; e_machine 0x28 = ARM.
+hdr=$(od -An -tx1 -N20 "$fs/opt/hybridnav/firmware/hybridnav-board-wb55.elf" | tr -d ' \n')
+[ "${hdr:0:14}" = 7f454c46010101 ] && [ "${hdr:36:4}" = 2800 ] || fail "the board firmware is not a 32-bit ARM ELF ($hdr)"
 echo "check-deb: $deb: arm64, $(grep -c . <<<"$contents") entries, user created, nothing enabled: ok"

@@ -8,8 +8,9 @@
 # would take the clone's test binaries as up to date here, with the clone's
 # path baked into them by env!("CARGO_MANIFEST_DIR") — they then fail once the
 # clone is gone. `make flash` is left out: it needs a board on USB (its build
-# half is `make firmware`); so is `make pi`: a cold cross build of 24 min on
-# the 2-core VM (docs: deploy/README.md), run on its own. Set FULL=1 to run `make
+# half is `make firmware`); so are `make pi` (a cold cross build of 24 min on
+# the 2-core VM) and `make pi-emulated` after it (~15 min under qemu;
+# deploy/README.md), run on their own. Set FULL=1 to run `make
 # test` and `make bench` whole;
 # READMECHECK_DIR moves the clone and its target (default
 # ${TMPDIR:-/tmp}/hybridnav-readme-check).

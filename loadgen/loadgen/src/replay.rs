@@ -58,7 +58,13 @@ pub struct ReplayOptions {
     pub corrupt: Option<Corruption>,
     /// `budgets` are the defaults, not the user's.
     pub default_budgets: bool,
+    /// How long the services loadgen starts may take to be ready (model warm).
+    pub ready_timeout: Duration,
 }
+
+/// How long a started service set may take to be ready by default: the model
+/// loads and warms every prompt prefix in a few seconds on the VM or a Pi 5.
+pub(crate) const READY_TIMEOUT: Duration = Duration::from_secs(120);
 
 /// The replay report (JSON keys are a contract).
 #[derive(Debug, Clone, Serialize)]
@@ -360,12 +366,14 @@ pub(crate) struct Connected {
     pub(crate) cfg: Config,
 }
 
-/// Opens `port`, or starts the service set on a fresh pty (model warm).
+/// Opens `port`, or starts the service set on a fresh pty (model warm, within
+/// `ready_timeout`).
 pub(crate) fn connect(
     port: Option<&str>,
     service_config: &Config,
     work_dir: &Path,
     tag: &str,
+    ready_timeout: Duration,
 ) -> anyhow::Result<Connected> {
     match port {
         Some(path) => Ok(Connected {
@@ -375,7 +383,7 @@ pub(crate) fn connect(
         }),
         None => {
             let opts = ServiceOptions::new(service_config.clone(), work_dir, tag);
-            let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(120), true)?;
+            let (set, pty) = ServiceSet::start_on_pty(&opts, ready_timeout, true)?;
             let link = Link::open(&pty)?;
             let cfg = set.config.clone();
             Ok(Connected { _started: Some((set, pty)), link, cfg })
@@ -404,7 +412,8 @@ pub(crate) fn settle(
 pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let cap = hybridnav_capture::read(&o.file).with_context(|| format!("cannot read capture {}", o.file.display()))?;
     let records: Vec<_> = cap.direction(Direction::McuToPi).cloned().collect();
-    let Connected { _started, mut link, cfg } = connect(o.port.as_deref(), &o.service_config, &o.work_dir, "replay")?;
+    let Connected { _started, mut link, cfg } =
+        connect(o.port.as_deref(), &o.service_config, &o.work_dir, "replay", o.ready_timeout)?;
     let stop = Arc::new(AtomicBool::new(false));
     let bus_rx = probe(cfg.clone(), stop.clone())?;
     let mut monitor = Monitor::new(&cfg, "loadgen-replay-monitor")?;

@@ -279,7 +279,8 @@ pub fn run(a: &SoakArgs) -> anyhow::Result<SoakReport> {
     let captures = load_captures(&files)?;
     let (dir, _keep) = crate::work_dir(a.work_dir.clone())?;
     let service_config = crate::service_config(a.config.as_deref())?;
-    let replay::Connected { _started, mut link, cfg } = replay::connect(None, &service_config, &dir, "soak")?;
+    let replay::Connected { _started, mut link, cfg } =
+        replay::connect(None, &service_config, &dir, "soak", replay::READY_TIMEOUT)?;
     let stop = Arc::new(AtomicBool::new(false));
     let bus = replay::probe(cfg.clone(), stop.clone())?;
     let mut monitor = Monitor::new(&cfg, "loadgen-soak-monitor")?;
