@@ -20,7 +20,7 @@
 //! The map has barn-dev's geometry exactly (`loadgen/maps/barn-dev/README.md`):
 //! 90 × 240 pixels of 0.05 m, origin (−4.5, 2.0), the field's cells 3 × 3 pixels
 //! from pixel row 88 (top first), start (−2.25, 3.0) heading +y, goal
-//! (−2.25, 13.0). Over seeds, the inner occupied fraction spans ≈ 0.03–0.4
+//! (−2.25, 13.0). Over seeds 1000–1199 the inner occupied fraction spans 0.013–0.36
 //! (barn-dev's ten: 0.05–0.27), so the generated set covers easier and harder
 //! worlds than the development maps.
 //!
