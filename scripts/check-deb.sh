@@ -31,12 +31,17 @@ if grep -v '^[[:space:]]*#' "$ctl/postinst" | grep -q 'systemctl enable'; then f
 grep -qx '/etc/hybridnav/hybridnav.toml' "$ctl/conffiles" || fail "the config is not a conffile"
 fs=$ctl/fs
 dpkg-deb --extract "$deb" "$fs"
+# elf FILE IDENT MACHINE WHAT: FILE starts with the ELF magic, then IDENT (its
+# class and data bytes: 0101 = 32-bit little-endian, 0201 = 64-bit
+# little-endian) and version 1, and its e_machine is MACHINE (two bytes, LE);
+# otherwise fail with WHAT.
+elf() {
+    local hdr
+    hdr=$(od -An -tx1 -N20 "$1" | tr -d ' \n')
+    [ "${hdr:0:14}" = "7f454c46${2}01" ] && [ "${hdr:36:4}" = "$3" ] || fail "$4 ($hdr)"
+}
 for b in serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav loadgen; do
-    # ELF magic, 64-bit, little-endian; e_machine 0xb7 = AArch64.
-    hdr=$(od -An -tx1 -N20 "$fs/opt/hybridnav/bin/$b" | tr -d ' \n')
-    [ "${hdr:0:14}" = 7f454c46020101 ] && [ "${hdr:36:4}" = b700 ] || fail "$b is not an AArch64 ELF ($hdr)"
+    elf "$fs/opt/hybridnav/bin/$b" 0201 b700 "$b is not an AArch64 ELF"   # e_machine 0xb7 = AArch64
 done
-# The board firmware: ELF, 32-bit, little-endian; e_machine 0x28 = ARM.
-hdr=$(od -An -tx1 -N20 "$fs/opt/hybridnav/firmware/hybridnav-board-wb55.elf" | tr -d ' \n')
-[ "${hdr:0:14}" = 7f454c46010101 ] && [ "${hdr:36:4}" = 2800 ] || fail "the board firmware is not a 32-bit ARM ELF ($hdr)"
+elf "$fs/opt/hybridnav/firmware/hybridnav-board-wb55.elf" 0101 2800 "the board firmware is not a 32-bit ARM ELF"   # 0x28 = ARM
 echo "check-deb: $deb: arm64, $(grep -c . <<<"$contents") entries, user created, nothing enabled: ok"

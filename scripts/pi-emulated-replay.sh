@@ -63,9 +63,10 @@ hang_timeout_ms = 60000
 startup_grace_ms = 600000
 EOF
 cargo build -q -p loadgen -p hybridnav
+bin=${CARGO_TARGET_DIR:-$root/target}/debug   # where that build put them (as the Makefile's BIN)
 start=$(date +%s)
 set +e
-"$root/target/debug/loadgen" replay "$capture" --config "$work/emulated.toml" --speed 1 \
+"$bin/loadgen" replay "$capture" --config "$work/emulated.toml" --speed 1 \
     --ready-timeout 45min --budget trigger_to_advice=65s@p100 --budget controller_step=2ms@p100 \
     --work-dir "$work/run" --report-json "$out/replay.json"
 rc=$?

@@ -15,7 +15,7 @@
 //! * `loadgen oracle`: agreement and regret per situation from decision files.
 //! * `loadgen demo`: what `make demo` runs (see the README).
 //! * `loadgen experiment`: the paper's Table 3 in the simulator (docs/experiment.md).
-//! * `loadgen train-dqn`: trains the firmware's DQN (docs/dqn.md); `loadgen
+//! * `loadgen train-dqn`: trains the firmware's DQN (docs/experiment.md); `loadgen
 //!   gen-maps`: BARN-style training worlds for it.
 
 mod bench_llm;
@@ -252,9 +252,9 @@ struct ReplayArgs {
     #[arg(long, default_value_t = 1)]
     corrupt_seed: u64,
     /// How long the services loadgen starts may take to load and warm the
-    /// model (e.g. `120s`, `20min` under emulation).
-    #[arg(long, default_value = "120s", value_parser = humantime::parse_duration)]
-    ready_timeout: std::time::Duration,
+    /// model (e.g. `20min` under emulation); default 120s.
+    #[arg(long, value_parser = humantime::parse_duration)]
+    ready_timeout: Option<std::time::Duration>,
 }
 
 /// The service config: the given file, or the defaults. A relative model path
@@ -388,7 +388,7 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
         work_dir: dir,
         corrupt: a.corrupt.as_deref().map(|c| corrupt::Corruption::parse(c, a.corrupt_seed)).transpose()?,
         default_budgets: a.budgets.is_empty(),
-        ready_timeout: a.ready_timeout,
+        ready_timeout: a.ready_timeout.unwrap_or(replay::READY_TIMEOUT),
     };
     let r = replay::run(&o)?;
     if let Some(p) = &a.report_json {

@@ -41,6 +41,12 @@ pub const MAP_PX: (usize, usize) = (90, 240);
 pub const FIELD_TOP_PX: usize = 88;
 /// Metres per pixel.
 pub const RESOLUTION_M: f64 = 0.05;
+/// The map's lower-left corner in the world, metres (barn-dev's origin).
+pub const ORIGIN: (f64, f64) = (-4.5, 2.0);
+/// Start position, metres (heading [`START_HEADING`]), and goal: barn-dev's.
+pub const START: (f64, f64) = (-2.25, 3.0);
+/// The goal, metres: 10 m ahead of the start, through the field.
+pub const GOAL: (f64, f64) = (-2.25, 13.0);
 /// Lowest initial fill probability.
 pub const FILL_MIN: f64 = 0.10;
 /// Highest initial fill probability.
@@ -95,7 +101,8 @@ pub fn barn_like(seed: u64) -> Result<Generated, MapError> {
         }
         if crosses(&field) {
             let grid = grid_of(&field)?;
-            let start_goal = StartGoal { start: Pose::new(-2.25, 3.0, START_HEADING), goal: Point::new(-2.25, 13.0) };
+            let start_goal =
+                StartGoal { start: Pose::new(START.0, START.1, START_HEADING), goal: Point::new(GOAL.0, GOAL.1) };
             return Ok(Generated { seed, fill, smoothing, attempts: attempt, field, grid, start_goal });
         }
     }
@@ -162,9 +169,9 @@ fn pixels(field: &[[bool; FIELD_CELLS]]) -> Vec<bool> {
     let (w, h) = MAP_PX;
     let mut px = vec![false; w * h];
     for row in 0..h {
+        let in_field = row.checked_sub(FIELD_TOP_PX).map(|r| r / CELL_PX).filter(|&r| r < field.len());
         for col in 0..w {
             let c = col / CELL_PX;
-            let in_field = row.checked_sub(FIELD_TOP_PX).map(|r| r / CELL_PX).filter(|&r| r < field.len());
             px[row * w + col] = is_wall(c) || in_field.is_some_and(|r| field[r][c]);
         }
     }
@@ -178,7 +185,7 @@ fn grid_of(field: &[[bool; FIELD_CELLS]]) -> Result<OccupancyGrid, MapError> {
         .rev()
         .flat_map(|r| (0..w).map(move |c| (r, c)))
         .map(|(r, c)| if px[r * w + c] { Cell::Occupied } else { Cell::Free });
-    OccupancyGrid::from_cells(w, h, RESOLUTION_M, Point::new(-4.5, 2.0), cells.collect())
+    OccupancyGrid::from_cells(w, h, RESOLUTION_M, Point::new(ORIGIN.0, ORIGIN.1), cells.collect())
 }
 
 impl Generated {
@@ -204,8 +211,9 @@ impl Generated {
     pub fn write(&self, dir: &Path, stem: &str) -> Result<PathBuf, MapError> {
         let io = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| MapError::Io(e).in_file(path));
         io(&dir.join(format!("{stem}.pgm")), &self.pgm())?;
+        let (ox, oy) = ORIGIN;
         let yaml = format!(
-            "image: {stem}.pgm\nresolution: {RESOLUTION_M}\norigin: [-4.5, 2.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n"
+            "image: {stem}.pgm\nresolution: {RESOLUTION_M}\norigin: [{ox:.1}, {oy:.1}, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n"
         );
         let yaml_path = dir.join(format!("{stem}.yaml"));
         io(&yaml_path, yaml.as_bytes())?;
@@ -273,9 +281,10 @@ mod tests {
             .flat_map(|r| (1..FIELD_CELLS - 1).map(move |c| (r, c)))
             .find(|&(r, c)| w.field[r][c])
             .unwrap();
-        let x = -4.5 + (c as f64 + 0.5) * 0.15;
-        let y = 14.0 - (FIELD_TOP_PX as f64 * 0.05 + (r as f64 + 0.5) * 0.15);
+        let top = ORIGIN.1 + MAP_PX.1 as f64 * RESOLUTION_M;
+        let x = ORIGIN.0 + (c as f64 + 0.5) * 0.15;
+        let y = top - (FIELD_TOP_PX as f64 * 0.05 + (r as f64 + 0.5) * 0.15);
         assert!(w.grid.is_occupied(x, y));
-        assert!(!w.grid.is_occupied(-2.25, 3.0));
+        assert!(!w.grid.is_occupied(START.0, START.1));
     }
 }
