@@ -65,7 +65,7 @@ use crate::advice::{ActiveAdvice, Phase, Rejection, ValidAdvice, shield_allows, 
 use crate::config::ControllerConfig;
 use crate::decision::{AgentSample, DecisionFunction, Observation};
 use crate::discretise::{Band, State};
-use crate::dqn::{DQN_INPUTS, Mlp, Scratch, dqn_inputs};
+use crate::dqn::{History, Inputs, Mlp, Scratch, dqn_inputs};
 use crate::horizon::HorizonTracker;
 use crate::qlearning::{QTable, argmax, decay_epsilon, epsilon_greedy};
 use crate::reward::step_reward;
@@ -271,7 +271,7 @@ struct Later {
     /// An agent step closed: its bookkeeping and the decision function's sample.
     agent: Option<(Closed, AgentSample)>,
     /// The DQN's outputs are reported for these inputs (an advice chose the action).
-    inference: Option<[f32; DQN_INPUTS]>,
+    inference: Option<Inputs>,
 }
 
 /// An agent step's reward, Q update and whether one was running: what
@@ -328,6 +328,8 @@ pub struct Controller {
     /// Triggers sent lately: id and MCU time in µs.
     recent_triggers: Deque<(u32, u64), 8>,
     dqn_scratch: Scratch,
+    /// The last steps' readings, for a network that reads how they changed.
+    history: History,
     horizons: Vec<HorizonTracker, MAX_HORIZONS>,
     step_reward: f32,
     sensors: SensorGuard,
@@ -389,6 +391,7 @@ impl Controller {
             provisional: None,
             recent_triggers: Deque::new(),
             dqn_scratch: Scratch::default(),
+            history: History::default(),
             horizons: Vec::new(),
             step_reward: 0.0,
             sensors: SensorGuard { last_good: [0; 3], fail_streak: [0; 3], seen: [false; 3] },
@@ -750,16 +753,18 @@ impl Controller {
                 epsilon_greedy(&self.table, s.id(), e, &mut self.rng)
             }
             PolicyKind::Dqn(ref mlp) => {
-                let x = self.inputs(distances_mm, goal);
+                let x = self.inputs(mlp, distances_mm, goal);
                 self.q_row = mlp.forward_in(&x, &mut self.dqn_scratch);
                 (argmax(&self.q_row).0, false)
             }
         }
     }
 
-    /// The DQN's inputs now.
-    fn inputs(&self, distances_mm: [u16; 3], goal: Option<GoalFix>) -> [f32; DQN_INPUTS] {
-        dqn_inputs(distances_mm, self.cfg.sensors.max_range_mm, goal.map(|g| g.bearing_rad), self.last_action)
+    /// The inputs of `mlp` now.
+    fn inputs(&self, mlp: &Mlp, distances_mm: [u16; 3], goal: Option<GoalFix>) -> Inputs {
+        let earlier = self.history.earlier();
+        let (range, bearing) = (self.cfg.sensors.max_range_mm, goal.map(|g| g.bearing_rad));
+        dqn_inputs(mlp.widths()[0], distances_mm, earlier, range, bearing, self.last_action)
     }
 
     /// Closes the running agent step with reward `r` (Q update, bookkeeping).
@@ -900,6 +905,7 @@ impl Controller {
     /// The second half of a step (see [`Commanded::finish`]).
     fn finish_step(&mut self, rest: Rest) -> StepEvents {
         let Rest { mut ev, distances, state, goal, now_us, later } = rest;
+        self.history.push(distances);
         self.catch_up(later, now_us, &mut ev);
         self.flush_early(&mut ev);
         self.observe_horizons(distances, &mut ev);
@@ -948,8 +954,8 @@ impl Controller {
             let (local, explored) = match advised {
                 // The advice drives: the network's outputs are only reported, so
                 // they are computed after the motor command.
-                Some(a) if matches!(self.policy, PolicyKind::Dqn(_)) => {
-                    later.inference = Some(self.inputs(d, goal));
+                Some(a) if let PolicyKind::Dqn(ref mlp) = self.policy => {
+                    later.inference = Some(self.inputs(mlp, d, goal));
                     (a, false)
                 }
                 _ => self.local_choice(state, d, goal),
@@ -1143,6 +1149,7 @@ impl Controller {
         self.prev_goal_m = None;
         self.steps_since_decision = 0;
         self.recent_rewards.clear();
+        self.history.clear();
         self.decision.reset_windows();
         self.pending.clear();
         &self.out

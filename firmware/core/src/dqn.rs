@@ -4,10 +4,19 @@
 //!
 //! ## Inputs
 //!
-//! [`DQN_INPUTS`] = 9 values: the three distances divided by the maximum range
-//! (0..1), sin and cos of the goal bearing (0 and 1 when unknown), and the
-//! previous action one-hot (4). Outputs: one value per action; the policy is the
-//! argmax.
+//! A network reads [`DQN_INPUTS`] = 9 or [`DQN_HISTORY_INPUTS`] = 12 values
+//! (its blob's first width says which), laid out by [`dqn_inputs`]:
+//!
+//! * 9, the reactive inputs: the three distances divided by the maximum range
+//!   (0..1), sin and cos of the goal bearing (0 and 1 when unknown), and the
+//!   previous action one-hot (4);
+//! * 12: the same, with the change of each distance over the last
+//!   [`HISTORY_STEPS`] control steps (200 ms, [`History`]) between the bearing
+//!   and the one-hot: `5 · (now − then)` in range units, clamped to ±1 (0 until
+//!   an episode has that many steps). One reading cannot tell a mover closing in
+//!   from a wall the robot drives at; two can.
+//!
+//! Outputs: one value per action; the policy is the argmax.
 //!
 //! ## Blob format
 //!
@@ -18,7 +27,7 @@
 //!   6          1     L, number of layers (1..=4)
 //!   7          1     flags: bit 0 = trained (written by `loadgen train-dqn`); other bits 0
 //!   8         16     name, ASCII, zero-padded
-//!  24     2(L+1)     widths, u16 LE: inputs (9), hidden…, outputs (4); each ≤ 64
+//!  24     2(L+1)     widths, u16 LE: inputs (9 or 12), hidden…, outputs (4); each ≤ 64
 //!   …          …     per layer l: W_l (out×in f32 LE, row-major, W[o][i]) then b_l (out f32 LE)
 //!   …          4     CRC-32/ISO-HDLC of all bytes before it, u32 LE
 //! ```
@@ -28,8 +37,22 @@
 use crate::qlearning::BLOB_CRC;
 use hybridnav_protocol::{Action, N_ACTIONS};
 
-/// Network inputs.
+/// Inputs of a reactive network (distances, bearing, previous action).
 pub const DQN_INPUTS: usize = 9;
+/// Inputs of a network that also sees how each distance changed
+/// ([`History`]).
+pub const DQN_HISTORY_INPUTS: usize = 12;
+/// The widest input a network may have: the length of [`Inputs`].
+pub const MAX_DQN_INPUTS: usize = DQN_HISTORY_INPUTS;
+/// A network's inputs; a network of `n` inputs reads the first `n`.
+pub type Inputs = [f32; MAX_DQN_INPUTS];
+/// Control steps (10 ms) between a reading and the earlier one it is
+/// compared with in the 12-input layout: 200 ms, in which the robot at top
+/// speed moves 60 mm — twice the readings' noise at 1 m (σ 20 mm each).
+pub const HISTORY_STEPS: usize = 20;
+/// The change of a normalised distance is multiplied by this before the
+/// clamp to ±1: a change of 0.4 m in 200 ms (2 m/s) saturates.
+const DELTA_GAIN: f32 = 5.0;
 /// Widest layer accepted.
 pub const MAX_WIDTH: usize = 64;
 /// Most layers accepted.
@@ -61,7 +84,7 @@ pub enum BlobError {
     Magic,
     /// Unknown format version.
     Version(u16),
-    /// Layer count or widths out of range, or not 9 inputs / 4 outputs.
+    /// Layer count or widths out of range, or not 9 or 12 inputs / 4 outputs.
     Shape,
     /// CRC mismatch.
     Crc,
@@ -79,7 +102,7 @@ impl core::fmt::Display for BlobError {
             BlobError::Length => f.write_str("DQN blob length does not match its header"),
             BlobError::Magic => f.write_str("not a hybridnav DQN blob (magic)"),
             BlobError::Version(v) => write!(f, "unknown DQN blob format version {v}"),
-            BlobError::Shape => f.write_str("DQN blob shape is not 9 inputs → ≤64-wide layers → 4 outputs"),
+            BlobError::Shape => f.write_str("DQN blob shape is not 9 or 12 inputs → ≤64-wide layers → 4 outputs"),
             BlobError::Crc => f.write_str("DQN blob CRC mismatch"),
             BlobError::NotFinite => f.write_str("DQN blob holds a NaN or infinite weight"),
             BlobError::Flags(v) => write!(f, "DQN blob has unknown flag bits {v:#04x}"),
@@ -145,7 +168,7 @@ impl Mlp {
                 return Err(BlobError::Shape);
             }
         }
-        if widths[0] != DQN_INPUTS || widths[layers] != N_ACTIONS {
+        if !matches!(widths[0], DQN_INPUTS | DQN_HISTORY_INPUTS) || widths[layers] != N_ACTIONS {
             return Err(BlobError::Shape);
         }
         let n = params_of(&widths[..=layers]);
@@ -206,27 +229,27 @@ impl Mlp {
     /// semantics (but for the sign of an exact zero where the first layer takes
     /// a one-hot as a lookup, [`dense_one_hot`]); only the instructions differ by
     /// layer width (see [`layer`]).
-    pub fn forward(&self, input: &[f32; DQN_INPUTS]) -> [f32; N_ACTIONS] {
+    pub fn forward(&self, input: &Inputs) -> [f32; N_ACTIONS] {
         self.forward_in(input, &mut Scratch::default())
     }
 
     /// [`Mlp::forward`] with the activations in `scratch`, which the caller
     /// keeps between calls: the controller's step then spends no instructions
     /// zeroing 512 bytes of stack (≈ 450 instructions under QEMU).
-    pub fn forward_in(&self, input: &[f32; DQN_INPUTS], scratch: &mut Scratch) -> [f32; N_ACTIONS] {
+    pub fn forward_in(&self, input: &Inputs, scratch: &mut Scratch) -> [f32; N_ACTIONS] {
         let [x, y] = &mut scratch.0;
         // The first layer reads the input where it is, and takes the previous
         // action's one-hot as a lookup when it is one (see [`dense_one_hot`]).
-        let n1 = self.widths[1];
-        let (w, bias) = self.params[..DQN_INPUTS * n1 + n1].split_at(DQN_INPUTS * n1);
-        match (one_hot(input), self.layers > 1) {
-            (Some(k), true) => dense_one_hot::<true>(w, bias, input, k, &mut x[..n1]),
-            (Some(k), false) => dense_one_hot::<false>(w, bias, input, k, &mut x[..n1]),
-            (None, true) => dense::<DQN_INPUTS, true>(w, bias, input, &mut x[..n1]),
-            (None, false) => dense::<DQN_INPUTS, false>(w, bias, input, &mut x[..n1]),
+        let (n0, n1) = (self.widths[0], self.widths[1]);
+        let (w, bias) = self.params[..n0 * n1 + n1].split_at(n0 * n1);
+        let relu = self.layers > 1;
+        if n0 == DQN_HISTORY_INPUTS {
+            first_layer::<DQN_HISTORY_INPUTS, { DQN_HISTORY_INPUTS - N_ACTIONS }>(w, bias, input, relu, &mut x[..n1]);
+        } else {
+            first_layer::<DQN_INPUTS, { DQN_INPUTS - N_ACTIONS }>(w, bias, input, relu, &mut x[..n1]);
         }
         let (mut a, mut b) = (x, y);
-        let mut at = DQN_INPUTS * n1 + n1;
+        let mut at = n0 * n1 + n1;
         for l in 1..self.layers {
             let (n_in, n_out) = (self.widths[l], self.widths[l + 1]);
             let w = &self.params[at..at + n_in * n_out];
@@ -265,6 +288,7 @@ fn layer<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
         4 => dense::<4, RELU>(w, b, x, y),
         8 => dense::<8, RELU>(w, b, x, y),
         DQN_INPUTS => dense::<DQN_INPUTS, RELU>(w, b, x, y),
+        12 => dense::<12, RELU>(w, b, x, y),
         16 => dense::<16, RELU>(w, b, x, y),
         32 => dense::<32, RELU>(w, b, x, y),
         _ => dense_any::<RELU>(w, b, x, y),
@@ -277,14 +301,24 @@ fn dense<const N: usize, const RELU: bool>(w: &[f32], b: &[f32], x: &[f32], y: &
     rows::<N, N, false, RELU>(w, b, x, 0, y);
 }
 
-/// Inputs before the previous action's one-hot.
-const DENSE_INPUTS: usize = DQN_INPUTS - N_ACTIONS;
+/// The first layer of a network of `N` inputs, `D = N − 4` of them before
+/// the previous action's one-hot: [`dense_one_hot`] when the tail is one, the
+/// plain sums otherwise.
+#[inline(always)]
+fn first_layer<const N: usize, const D: usize>(w: &[f32], b: &[f32], x: &Inputs, relu: bool, y: &mut [f32]) {
+    match (one_hot::<N>(x), relu) {
+        (Some(k), true) => dense_one_hot::<N, D, true>(w, b, x, k, y),
+        (Some(k), false) => dense_one_hot::<N, D, false>(w, b, x, k, y),
+        (None, true) => dense::<N, true>(w, b, x, y),
+        (None, false) => dense::<N, false>(w, b, x, y),
+    }
+}
 
-/// Which action the last four inputs name, when they are a one-hot (one
+/// Which action the four inputs before `N` name, when they are a one-hot (one
 /// exact 1.0, the rest zeros) — as [`dqn_inputs`] always makes them.
 #[inline(always)]
-fn one_hot(x: &[f32; DQN_INPUTS]) -> Option<usize> {
-    let t = &x[DENSE_INPUTS..];
+fn one_hot<const N: usize>(x: &Inputs) -> Option<usize> {
+    let t = &x[N - N_ACTIONS..N];
     match (t[0] == 1.0, t[1] == 1.0, t[2] == 1.0, t[3] == 1.0) {
         (true, false, false, false) if t[1] == 0.0 && t[2] == 0.0 && t[3] == 0.0 => Some(0),
         (false, true, false, false) if t[0] == 0.0 && t[2] == 0.0 && t[3] == 0.0 => Some(1),
@@ -295,15 +329,21 @@ fn one_hot(x: &[f32; DQN_INPUTS]) -> Option<usize> {
 }
 
 /// The first layer when the previous action enters as a one-hot: each row's
-/// sum is `b + w[0]·x[0] + … + w[4]·x[4] + w[5 + k]` — four columns become a
-/// lookup instead of four multiply-accumulates (~80 instructions of a forward
-/// pass on the Cortex-M4). The same value as the plain sum: `1·w` is exact and
-/// adding `0·w` leaves a sum unchanged, except that `−0 + +0` gives `+0`, so
-/// an output can differ only in the sign of an exact zero (which neither ReLU,
-/// the next layer's sums nor the argmax can tell apart).
+/// sum is `b + w[0]·x[0] + … + w[D−1]·x[D−1] + w[D + k]` — four columns become
+/// a lookup instead of four multiply-accumulates (~80 instructions of a
+/// forward pass on the Cortex-M4). The same value as the plain sum: `1·w` is
+/// exact and adding `0·w` leaves a sum unchanged, except that `−0 + +0` gives
+/// `+0`, so an output can differ only in the sign of an exact zero (which
+/// neither ReLU, the next layer's sums nor the argmax can tell apart).
 #[inline(always)]
-fn dense_one_hot<const RELU: bool>(w: &[f32], b: &[f32], x: &[f32; DQN_INPUTS], k: usize, y: &mut [f32]) {
-    rows::<DQN_INPUTS, DENSE_INPUTS, true, RELU>(w, b, x, DENSE_INPUTS + k.min(N_ACTIONS - 1), y);
+fn dense_one_hot<const N: usize, const D: usize, const RELU: bool>(
+    w: &[f32],
+    b: &[f32],
+    x: &Inputs,
+    k: usize,
+    y: &mut [f32],
+) {
+    rows::<N, D, true, RELU>(w, b, x, D + k.min(N_ACTIONS - 1), y);
 }
 
 /// The kernel of [`dense`] and [`dense_one_hot`]: rows of `STRIDE` weights,
@@ -398,18 +438,27 @@ pub fn sin_cos(x: f32) -> (f32, f32) {
     (sin, cos_sign * cos)
 }
 
-/// The network inputs of a situation (see the module docs).
+/// The network inputs of a situation in the layout of a network of `width`
+/// inputs (see the module docs): `earlier_mm` is the reading
+/// [`HISTORY_STEPS`] steps before `distances_mm` ([`History::earlier`]; `None`
+/// reads as no change), used by the 12-input layout alone. The entries a
+/// network does not read are 0.
 pub fn dqn_inputs(
+    width: usize,
     distances_mm: [u16; 3],
+    earlier_mm: Option<[u16; 3]>,
     max_range_mm: u16,
     bearing_rad: Option<f32>,
     prev: Action,
-) -> [f32; DQN_INPUTS] {
+) -> Inputs {
     let range = f32::from(max_range_mm.max(1));
-    let mut x = [0f32; DQN_INPUTS];
+    let unit = |mm: u16| {
+        let d = f32::from(mm) / range;
+        if d > 1.0 { 1.0 } else { d }
+    };
+    let mut x = [0f32; MAX_DQN_INPUTS];
     for i in 0..3 {
-        let d = f32::from(distances_mm[i]) / range;
-        x[i] = if d > 1.0 { 1.0 } else { d };
+        x[i] = unit(distances_mm[i]);
     }
     let (s, c) = match bearing_rad {
         Some(b) => sin_cos(b),
@@ -417,8 +466,59 @@ pub fn dqn_inputs(
     };
     x[3] = s;
     x[4] = c;
-    x[5 + prev.index()] = 1.0;
+    let hot = if width == DQN_HISTORY_INPUTS {
+        if let Some(e) = earlier_mm {
+            for i in 0..3 {
+                x[5 + i] = (DELTA_GAIN * (x[i] - unit(e[i]))).clamp(-1.0, 1.0);
+            }
+        }
+        DQN_HISTORY_INPUTS - N_ACTIONS
+    } else {
+        DQN_INPUTS - N_ACTIONS
+    };
+    x[hot + prev.index()] = 1.0;
     x
+}
+
+/// The sanitised readings of the last [`HISTORY_STEPS`] control steps, for
+/// the 12-input layout: the controller (and the trainer's model of it) pushes
+/// each step's readings after the step has used them, so that
+/// [`History::earlier`] at a step is the reading [`HISTORY_STEPS`] steps
+/// before it. A ring of fixed size (120 bytes); cleared with each episode.
+#[derive(Clone, Debug)]
+pub struct History {
+    buf: [[u16; 3]; HISTORY_STEPS],
+    next: usize,
+    len: usize,
+}
+
+impl Default for History {
+    fn default() -> Self {
+        History { buf: [[0; 3]; HISTORY_STEPS], next: 0, len: 0 }
+    }
+}
+
+impl History {
+    /// Keeps a step's readings, forgetting the oldest.
+    pub fn push(&mut self, distances_mm: [u16; 3]) {
+        self.buf[self.next] = distances_mm;
+        self.next = if self.next + 1 == HISTORY_STEPS { 0 } else { self.next + 1 };
+        if self.len < HISTORY_STEPS {
+            self.len += 1;
+        }
+    }
+
+    /// The reading [`HISTORY_STEPS`] steps before the current one, once that
+    /// many have been pushed.
+    pub fn earlier(&self) -> Option<[u16; 3]> {
+        (self.len == HISTORY_STEPS).then(|| self.buf[self.next])
+    }
+
+    /// Forgets every reading (a new episode).
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.next = 0;
+    }
 }
 
 /// Writes a blob from its parts (tools and tests; the MCU only reads blobs).
@@ -494,22 +594,22 @@ mod tests {
         assert_eq!(mlp.params(), 9 * 2 + 2 + 2 * 4 + 4);
         // x = [0.5, 0.25, 1.0, sin 0 = 0, cos 0 = 1, 1, 0, 0, 0]
         // h0 = relu(0.5 + 0 - 0.1) = 0.4; h1 = relu(-0.5 + 0.25 + 0.2) = 0
-        let x = dqn_inputs([1000, 500, 2000], 2000, Some(0.0), Action::Forward);
-        assert_eq!(x, [0.5, 0.25, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+        let x = dqn_inputs(9, [1000, 500, 2000], Some([0, 0, 0]), 2000, Some(0.0), Action::Forward);
+        assert_eq!(x, [0.5, 0.25, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         let y = mlp.forward(&x);
         assert!(close(y, [0.8, 0.0, 0.5, 0.25]), "{y:?}");
         assert_eq!(argmax(&y).0, Action::Forward);
         // x0 = 0.05, x1 = 0.9, x3 = sin(pi/2) = 1
         // h0 = relu(0.05 + 0.5 - 0.1) = 0.45; h1 = relu(-0.05 + 0.9 + 0.2) = 1.05
-        let x = dqn_inputs([100, 1800, 300], 2000, Some(core::f32::consts::FRAC_PI_2), Action::Left);
+        let x = dqn_inputs(9, [100, 1800, 300], None, 2000, Some(core::f32::consts::FRAC_PI_2), Action::Left);
         let y = mlp.forward(&x);
         assert!(close(y, [0.9, 1.05, -0.55, 0.25]), "{y:?}");
         assert_eq!(argmax(&y).0, Action::Left);
     }
 
     /// The plain definition: each output's sum from its bias, inputs in order.
-    fn reference(widths: &[usize], params: &[f32], x: &[f32; DQN_INPUTS]) -> [f32; N_ACTIONS] {
-        let mut a: std::vec::Vec<f32> = x.to_vec();
+    fn reference(widths: &[usize], params: &[f32], x: &Inputs) -> [f32; N_ACTIONS] {
+        let mut a: std::vec::Vec<f32> = x[..widths[0]].to_vec();
         let mut at = 0;
         for l in 0..widths.len() - 1 {
             let (n_in, n_out) = (widths[l], widths[l + 1]);
@@ -530,10 +630,20 @@ mod tests {
 
     #[test]
     fn every_kernel_gives_the_bits_of_the_plain_sums() {
-        // Widths with a kernel of their own (4, 8, 9, 16, 32) and without (5, 13, 64),
-        // with row counts that are and are not multiples of four.
-        let shapes: [&[usize]; 7] =
-            [&[9, 16, 16, 4], &[9, 8, 4], &[9, 4], &[9, 4, 4], &[9, 32, 5, 4], &[9, 13, 7, 4], &[9, 64, 9, 4]];
+        // Widths with a kernel of their own (4, 8, 9, 12, 16, 32) and without (5, 13, 64),
+        // with row counts that are and are not multiples of four; both input layouts.
+        let shapes: [&[usize]; 10] = [
+            &[9, 16, 16, 4],
+            &[9, 8, 4],
+            &[9, 4],
+            &[9, 4, 4],
+            &[9, 32, 5, 4],
+            &[9, 13, 7, 4],
+            &[9, 64, 9, 4],
+            &[12, 16, 12, 4],
+            &[12, 4],
+            &[12, 13, 12, 4],
+        ];
         let mut rng = oorandom::Rand32::new(11);
         let mut scratch = Scratch::default();
         let mut buf = std::vec![0u8; 64 * 1024];
@@ -542,7 +652,7 @@ mod tests {
             let n = write_blob("k", widths, &params, 0, &mut buf).unwrap();
             let mlp = Mlp::from_blob(&buf[..n]).unwrap();
             for _ in 0..50 {
-                let x: [f32; DQN_INPUTS] = core::array::from_fn(|_| rng.rand_float() * 2.0 - 1.0);
+                let x: Inputs = core::array::from_fn(|_| rng.rand_float() * 2.0 - 1.0);
                 let want = reference(widths, &params, &x).map(f32::to_bits);
                 assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?}");
                 assert_eq!(mlp.forward(&x).map(f32::to_bits), want, "{widths:?}");
@@ -555,7 +665,7 @@ mod tests {
         // What the controller feeds (`dqn_inputs`: a one-hot tail), for every
         // previous action, against the plain definition; and tails that are not
         // a one-hot (two ones, a one and a half, no one) take the plain kernel.
-        let shapes: [&[usize]; 4] = [&[9, 16, 16, 4], &[9, 8, 4], &[9, 4], &[9, 13, 7, 4]];
+        let shapes: [&[usize]; 6] = [&[9, 16, 16, 4], &[9, 8, 4], &[9, 4], &[9, 13, 7, 4], &[12, 16, 12, 4], &[12, 4]];
         let tails: [[f32; N_ACTIONS]; 3] = [[1.0, 1.0, 0.0, 0.0], [0.0, 1.0, 0.5, 0.0], [0.0; N_ACTIONS]];
         let mut rng = oorandom::Rand32::new(12);
         let mut scratch = Scratch::default();
@@ -566,17 +676,20 @@ mod tests {
             let mlp = Mlp::from_blob(&buf[..n]).unwrap();
             for _ in 0..20 {
                 let d = core::array::from_fn(|_| rng.rand_range(0..2500) as u16);
+                let e = core::array::from_fn(|_| rng.rand_range(0..2500) as u16);
                 let bearing = rng.rand_float() * 6.0 - 3.0;
+                let n = widths[0];
+                let hot = |x: &Inputs| if n == 9 { one_hot::<9>(x) } else { one_hot::<12>(x) };
                 for prev in Action::ALL {
-                    let x = dqn_inputs(d, 2000, Some(bearing), prev);
-                    assert_eq!(one_hot(&x), Some(prev.index()));
+                    let x = dqn_inputs(n, d, Some(e), 2000, Some(bearing), prev);
+                    assert_eq!(hot(&x), Some(prev.index()));
                     let want = reference(widths, &params, &x).map(f32::to_bits);
                     assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?} {prev:?}");
                 }
                 for tail in tails {
-                    let mut x = dqn_inputs(d, 2000, Some(bearing), Action::Stop);
-                    x[DENSE_INPUTS..].copy_from_slice(&tail);
-                    assert_eq!(one_hot(&x), None);
+                    let mut x = dqn_inputs(n, d, Some(e), 2000, Some(bearing), Action::Stop);
+                    x[n - N_ACTIONS..n].copy_from_slice(&tail);
+                    assert_eq!(hot(&x), None);
                     let want = reference(widths, &params, &x).map(f32::to_bits);
                     assert_eq!(mlp.forward_in(&x, &mut scratch).map(f32::to_bits), want, "{widths:?} {tail:?}");
                 }
@@ -591,6 +704,56 @@ mod tests {
         let mut buf = std::vec![0u8; 64 * 1024];
         let n = write_blob("big", &widths, &params, 0, &mut buf).unwrap();
         assert_eq!(Mlp::from_blob(&buf[..n]).err(), Some(BlobError::TooLarge(params.len())));
+    }
+
+    #[test]
+    fn the_history_layout_holds_the_clamped_change_of_each_reading() {
+        // Now 1000/500/2000 mm, 200 ms before 1250/250/0: changes −0.125, +0.125, +1
+        // of the range, times 5 (−0.625, +0.625, clamped +1); the one-hot moves behind them.
+        let x = dqn_inputs(12, [1000, 500, 2000], Some([1250, 250, 0]), 2000, Some(0.0), Action::Right);
+        assert_eq!(x, [0.5, 0.25, 1.0, 0.0, 1.0, -0.625, 0.625, 1.0, 0.0, 0.0, 1.0, 0.0]);
+        // Readings beyond the range count as the range: no change from 2500 to 3000.
+        let x = dqn_inputs(12, [3000, 500, 500], Some([2500, 500, 500]), 2000, None, Action::Forward);
+        assert_eq!(&x[5..], &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+        // No earlier reading yet: no change.
+        let x = dqn_inputs(12, [1000, 500, 2000], None, 2000, None, Action::Forward);
+        assert_eq!(&x[5..8], &[0.0; 3]);
+    }
+
+    #[test]
+    fn history_gives_the_reading_twenty_steps_back_once_it_has_one() {
+        let mut h = History::default();
+        for k in 0..HISTORY_STEPS as u16 {
+            assert_eq!(h.earlier(), None, "after {k}");
+            h.push([k, k + 1, k + 2]);
+        }
+        assert_eq!(h.earlier(), Some([0, 1, 2]));
+        for k in HISTORY_STEPS as u16..3 * HISTORY_STEPS as u16 {
+            h.push([k, k + 1, k + 2]);
+            let then = k + 1 - HISTORY_STEPS as u16;
+            assert_eq!(h.earlier(), Some([then, then + 1, then + 2]));
+        }
+        h.clear();
+        assert_eq!(h.earlier(), None);
+    }
+
+    #[test]
+    fn a_twelve_input_network_reads_the_change_and_a_nine_input_one_does_not() {
+        // 12 → 4: output k is the change of reading k (k < 3); output 3 a constant.
+        let mut params = std::vec![0.0f32; 12 * 4 + 4];
+        for k in 0..3 {
+            params[k * 12 + 5 + k] = 1.0;
+        }
+        params[12 * 4 + 3] = 0.1;
+        let mut buf = [0u8; 512];
+        let n = write_blob("h", &[12, 4], &params, 0, &mut buf).unwrap();
+        let mlp = Mlp::from_blob(&buf[..n]).unwrap();
+        let x = dqn_inputs(12, [1000, 1000, 1000], Some([1000, 900, 1040]), 2000, None, Action::Stop);
+        assert!(close(mlp.forward(&x), [0.0, 0.25, -0.1, 0.1]), "{:?}", mlp.forward(&x));
+        // The hand-set network's outputs do not depend on what came before.
+        let reactive = Mlp::from_blob(REACTIVE_BLOB).unwrap();
+        let at = |e| reactive.forward(&dqn_inputs(9, [400, 900, 300], e, 2000, Some(0.3), Action::Left));
+        assert_eq!(at(None), at(Some([2000, 100, 100])));
     }
 
     #[test]
@@ -631,7 +794,7 @@ mod tests {
     fn the_shipped_blob_is_the_trained_one_and_says_so() {
         let mlp = Mlp::from_blob(DEFAULT_BLOB).unwrap();
         assert_eq!((mlp.name(), mlp.trained(), mlp.widths()), ("dqn-trained-v3", true, &[9, 16, 16, 4][..]));
-        let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(d, 2000, Some(b), Action::Forward))).0;
+        let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(9, d, None, 2000, Some(b), Action::Forward))).0;
         // What it learned: open road with the goal ahead, drive.
         assert_eq!(act([2000, 2000, 2000], 0.0), Action::Forward);
     }
@@ -640,7 +803,7 @@ mod tests {
     fn the_hand_set_blob_loads_and_reacts() {
         let mlp = Mlp::from_blob(REACTIVE_BLOB).unwrap();
         assert_eq!((mlp.name(), mlp.trained()), ("reactive-v1", false));
-        let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(d, 2000, Some(b), Action::Forward))).0;
+        let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(9, d, None, 2000, Some(b), Action::Forward))).0;
         // Open space, goal ahead: forward.
         assert_eq!(act([2000, 2000, 2000], 0.0), Action::Forward);
         // Wall ahead, more room on the left: turn left; mirrored: right.

@@ -310,6 +310,41 @@ fn the_dqn_policy_drives_the_blob_argmax() {
     assert!((0..N_STATES as u8).all(|s| c.table().row(s) == [0.0; 4]));
 }
 
+/// A 12-input network that stops when the front reading closes in and drives
+/// on otherwise: Q(forward) = 0.1, Q(stop) = −(change of the front reading).
+fn stop_when_closing() -> Mlp {
+    let mut params = vec![0.0f32; dqn::DQN_HISTORY_INPUTS * N_ACTIONS + N_ACTIONS];
+    params[Action::Stop.index() * dqn::DQN_HISTORY_INPUTS + 5] = -1.0;
+    params[dqn::DQN_HISTORY_INPUTS * N_ACTIONS + Action::Forward.index()] = 0.1;
+    let mut buf = [0u8; 512];
+    let n = dqn::write_blob("closing", &[dqn::DQN_HISTORY_INPUTS, N_ACTIONS], &params, 0, &mut buf).unwrap();
+    Mlp::from_blob(&buf[..n]).unwrap()
+}
+
+#[test]
+fn a_history_network_sees_a_reading_close_in_and_forgets_it_with_the_episode() {
+    let mut c = Controller::new(only(None), PolicyKind::Dqn(stop_when_closing()), 1);
+    let mut t = 0u64;
+    let mut step = |c: &mut Controller, front: u16| {
+        t += 1;
+        c.step(&readings([front, 2000, 2000], 5.0), t * 10_000).action
+    };
+    // A steady reading: no change, forward.
+    for _ in 0..40 {
+        assert_eq!(step(&mut c, 1500), Action::Forward);
+    }
+    // Closing in by 10 mm per step: 200 mm in 200 ms reads as −0.5; the next decision stops.
+    let actions: Vec<Action> = (0..30).map(|k| step(&mut c, 1500 - 10 * k)).collect();
+    assert_eq!(actions[29], Action::Stop, "{actions:?}");
+    // A new episode starts without a past: a first reading far below the last
+    // episode's is no change (forward), not a 1 000 mm fall (stop).
+    for _ in 0..30 {
+        step(&mut c, 2000);
+    }
+    c.end_episode(EpisodeEnd::Timeout, 0);
+    assert_eq!(step(&mut c, 1000), Action::Forward);
+}
+
 #[test]
 fn telemetry_carries_the_state() {
     let mut c = Controller::new(only(None), PolicyKind::QLearning, 1);

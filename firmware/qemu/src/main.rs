@@ -331,18 +331,18 @@ fn micro(out: &mut Out, c: &mut Counter) {
     });
     let _ = writeln!(out, "micro: libm::sinf                       {n:>6} instructions");
     let n = c.measure(|| {
-        black_box(dqn_inputs(black_box([400, 300, 350]), 2000, black_box(Some(b)), Action::Left));
+        black_box(dqn_inputs(9, black_box([400, 300, 350]), None, 2000, black_box(Some(b)), Action::Left));
     });
     let _ = writeln!(out, "micro: dqn_inputs (sinf + cosf)         {n:>6} instructions");
     let n = c.measure(|| {
-        black_box(dqn_inputs(black_box([400, 300, 350]), 2000, black_box(None), Action::Left));
+        black_box(dqn_inputs(9, black_box([400, 300, 350]), None, 2000, black_box(None), Action::Left));
     });
     let _ = writeln!(out, "micro: dqn_inputs (no bearing)          {n:>6} instructions");
     for (label, blob) in
         [("trained 9-16-16-4 (shipped)", DEFAULT_BLOB), ("hand-set 9-8-4", hybridnav_firmware::dqn::REACTIVE_BLOB)]
     {
         if let Ok(mlp) = hybridnav_firmware::Mlp::from_blob(blob) {
-            let x = black_box(dqn_inputs([400, 300, 350], 2000, Some(0.3), Action::Left));
+            let x = black_box(dqn_inputs(mlp.widths()[0], [400, 300, 350], Some([420, 310, 350]), 2000, Some(0.3), Action::Left));
             let mut scratch = hybridnav_firmware::dqn::Scratch::default();
             let n = c.measure(|| {
                 black_box(black_box(&mlp).forward_in(&x, black_box(&mut scratch)));

@@ -13,7 +13,9 @@
 //! the three readings after the controller's own sanitising
 //! ([`hybridnav_firmware::controller::sanitise_reading`], a fault reusing the
 //! last good value) over the maximum range, sin/cos of the goal bearing, the
-//! previous action one-hot. One decision per agent step (10 × 10 ms, held),
+//! previous action one-hot — and, with `inputs` = 12, the change of each
+//! reading over the last 200 ms ([`hybridnav_firmware::dqn::History`], kept
+//! per control step as the controller keeps it). One decision per agent step (10 × 10 ms, held),
 //! at full speed, rewarded by the controller's reward function
 //! ([`hybridnav_firmware::reward::step_reward`], summed over the agent step;
 //! ±10 on goal/collision, a timeout is not terminal).
@@ -58,7 +60,9 @@ use candle_core::{D, DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use hybridnav_firmware::config::{ControllerConfig, SensorConfig};
 use hybridnav_firmware::controller::sanitise_reading;
-use hybridnav_firmware::dqn::{DQN_INPUTS, FLAG_TRAINED, Mlp, dqn_inputs, write_blob};
+use hybridnav_firmware::dqn::{
+    DQN_HISTORY_INPUTS, DQN_INPUTS, FLAG_TRAINED, History, Inputs, Mlp, dqn_inputs, write_blob,
+};
 use hybridnav_firmware::reward::step_reward;
 use hybridnav_firmware::{MotorCommand, Readings};
 use hybridnav_protocol::{Action, N_ACTIONS};
@@ -73,7 +77,7 @@ pub enum TrainError {
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
     /// The network shape cannot be a firmware blob.
-    #[error("network {0:?} cannot be written as a firmware blob (9 inputs, 4 outputs, ≤ 64 wide, ≤ 4 layers)")]
+    #[error("network {0:?} cannot be written as a firmware blob (9 or 12 inputs, 4 outputs, ≤ 64 wide, ≤ 4 layers)")]
     Shape(Vec<usize>),
     /// No world to train in.
     #[error("no training world")]
@@ -87,6 +91,9 @@ pub struct TrainConfig {
     pub episodes: usize,
     /// Seed of weights, exploration, replay sampling and worlds.
     pub seed: u64,
+    /// Network inputs: 9 (reactive) or 12 (with the change of each reading
+    /// over 200 ms); see [`hybridnav_firmware::dqn`].
+    pub inputs: usize,
     /// Hidden layer widths.
     pub hidden: Vec<usize>,
     /// Discount per agent step.
@@ -151,6 +158,7 @@ impl Default for TrainConfig {
         Self {
             episodes: 2000,
             seed: 9,
+            inputs: DQN_INPUTS,
             hidden: vec![16, 16],
             gamma: 0.9,
             lr: 1e-3,
@@ -265,7 +273,7 @@ impl Selection {
 }
 
 /// The firmware network's choice on `s`: the argmax of its outputs, as the MCU takes it.
-fn greedy(mlp: &Mlp, s: &[f32; DQN_INPUTS]) -> Action {
+fn greedy(mlp: &Mlp, s: &Inputs) -> Action {
     hybridnav_firmware::qlearning::argmax(&mlp.forward(s)).0
 }
 
@@ -292,7 +300,7 @@ fn score(
             let mut view = View::start(&mut world, ctx.ccfg.sensors);
             let mut prev = Action::Stop;
             for _ in 0..timeout_steps {
-                let a = greedy(actor, &view.inputs(prev));
+                let a = greedy(actor, &view.inputs(actor, prev));
                 match agent_step(&mut world, &mut view, a, ctx).1 {
                     Some(Outcome::Success) => successes += 1,
                     Some(Outcome::Collision) => collisions += 1,
@@ -310,10 +318,10 @@ fn score(
 }
 
 struct Transition {
-    s: [f32; DQN_INPUTS],
+    s: Inputs,
     a: u32,
     r: f32,
-    s2: [f32; DQN_INPUTS],
+    s2: Inputs,
     terminal: bool,
     /// The teacher's action in `s`, where it gave one: the large-margin
     /// loss's `a_E` (the action taken, `a`, is what TD learns from).
@@ -386,6 +394,8 @@ impl Net {
 struct View {
     /// The sanitised distances (each the last good value of its sensor).
     last_good: [u16; 3],
+    /// The earlier steps' `last_good`, as the controller keeps them.
+    history: History,
     sensors: SensorConfig,
     /// Goal bearing and goal distance of the last reading.
     bearing: Option<f32>,
@@ -395,12 +405,25 @@ struct View {
 impl View {
     /// The first look of an episode.
     fn start(world: &mut World, sensors: SensorConfig) -> View {
-        let mut v = View { last_good: [sensors.max_range_mm; 3], sensors, bearing: None, goal: None };
-        v.see(&world.sense());
+        let mut v = View {
+            last_good: [sensors.max_range_mm; 3],
+            history: History::default(),
+            sensors,
+            bearing: None,
+            goal: None,
+        };
+        v.read(&world.sense());
         v
     }
 
+    /// The next control step's readings: the controller keeps the last
+    /// step's in its history (after that step used them), then reads.
     fn see(&mut self, r: &Readings) {
+        self.history.push(self.last_good);
+        self.read(r);
+    }
+
+    fn read(&mut self, r: &Readings) {
         for (i, x) in r.tof.iter().enumerate() {
             if let Some(v) = sanitise_reading(*x, &self.sensors) {
                 self.last_good[i] = v;
@@ -410,9 +433,14 @@ impl View {
         self.goal = r.goal.map(|g| g.distance_m).filter(|d| d.is_finite());
     }
 
-    /// The network's inputs after `prev`.
-    fn inputs(&self, prev: Action) -> [f32; DQN_INPUTS] {
-        dqn_inputs(self.last_good, self.sensors.max_range_mm, self.bearing, prev)
+    /// The inputs of `mlp` after `prev`.
+    fn inputs(&self, mlp: &Mlp, prev: Action) -> Inputs {
+        self.inputs_of(mlp.widths()[0], prev)
+    }
+
+    /// The inputs of a network of `width` inputs after `prev`.
+    fn inputs_of(&self, width: usize, prev: Action) -> Inputs {
+        dqn_inputs(width, self.last_good, self.history.earlier(), self.sensors.max_range_mm, self.bearing, prev)
     }
 }
 
@@ -463,13 +491,13 @@ struct Teacher {
 }
 
 impl Teacher {
-    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
-        greedy(&self.mlp, s)
+    fn greedy(&self, view: &View, prev: Action) -> Action {
+        greedy(&self.mlp, &view.inputs(&self.mlp, prev))
     }
 
     /// The teacher's action in `world` as `view` sees it after `prev`.
     fn choose(&self, world: &World, view: &View, prev: Action, ctx: &StepCtx) -> Action {
-        let own = self.greedy(&view.inputs(prev));
+        let own = self.greedy(view, prev);
         if self.lookahead == 0 {
             return own;
         }
@@ -499,7 +527,7 @@ impl Teacher {
                 return (ret, end);
             }
             discount *= ctx.gamma;
-            a = self.greedy(&v.inputs(a));
+            a = self.greedy(&v, a);
         }
         (ret, None)
     }
@@ -554,8 +582,11 @@ struct Learner {
 
 impl Learner {
     fn new(cfg: &TrainConfig, rng: &mut oorandom::Rand32, dev: &Device) -> Result<Learner, TrainError> {
+        if !matches!(cfg.inputs, DQN_INPUTS | DQN_HISTORY_INPUTS) {
+            return Err(TrainError::Shape(vec![cfg.inputs, N_ACTIONS]));
+        }
         let widths: Vec<usize> =
-            std::iter::once(DQN_INPUTS).chain(cfg.hidden.iter().copied()).chain([N_ACTIONS]).collect();
+            std::iter::once(cfg.inputs).chain(cfg.hidden.iter().copied()).chain([N_ACTIONS]).collect();
         let net = Net::new(&widths, rng, dev)?;
         let target = net.snapshot()?;
         let opt = AdamW::new(net.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
@@ -564,7 +595,7 @@ impl Learner {
     }
 
     /// The actor's greedy action on `s`.
-    fn greedy(&self, s: &[f32; DQN_INPUTS]) -> Action {
+    fn greedy(&self, s: &Inputs) -> Action {
         greedy(&self.actor, s)
     }
 
@@ -599,9 +630,11 @@ fn update(
 ) -> Result<f32, TrainError> {
     let n = batch.len();
     let gamma = cfg.gamma;
-    let flat = |f: &dyn Fn(&Transition) -> [f32; DQN_INPUTS]| -> Vec<f32> { batch.iter().flat_map(|t| f(t)).collect() };
-    let s = Tensor::from_vec(flat(&|t| t.s), (n, DQN_INPUTS), dev)?;
-    let s2 = Tensor::from_vec(flat(&|t| t.s2), (n, DQN_INPUTS), dev)?;
+    let width = cfg.inputs;
+    let flat =
+        |f: &dyn Fn(&Transition) -> Inputs| -> Vec<f32> { batch.iter().flat_map(|t| f(t)[..width].to_vec()).collect() };
+    let s = Tensor::from_vec(flat(&|t| t.s), (n, width), dev)?;
+    let s2 = Tensor::from_vec(flat(&|t| t.s2), (n, width), dev)?;
     let a = Tensor::from_vec(batch.iter().map(|t| t.a).collect::<Vec<u32>>(), (n, 1), dev)?;
     let r = Tensor::from_vec(batch.iter().map(|t| t.r).collect::<Vec<f32>>(), n, dev)?;
     let live = Tensor::from_vec(batch.iter().map(|t| f32::from(u8::from(!t.terminal))).collect::<Vec<f32>>(), n, dev)?;
@@ -699,7 +732,7 @@ pub fn train(
         let (mut ret, mut steps) = (0.0f32, 0usize);
         let timeout_steps = (cfg.timeout_s * 10.0) as usize;
         let outcome = loop {
-            let s = view.inputs(prev);
+            let s = view.inputs_of(cfg.inputs, prev);
             let explore = rng.rand_float() < epsilon;
             let a = if explore {
                 Action::ALL[rng.rand_range(0..N_ACTIONS as u32) as usize]
@@ -723,7 +756,7 @@ pub fn train(
                 None => (false, None),
             };
             ret += r;
-            let t = Transition { s, a: a.index() as u32, r, s2: view.inputs(a), terminal, label };
+            let t = Transition { s, a: a.index() as u32, r, s2: view.inputs_of(cfg.inputs, a), terminal, label };
             mem.keep(t, teaching.is_some() && !explore);
             transitions += 1;
             labelled += usize::from(labelling.is_some());
@@ -817,7 +850,7 @@ mod tests {
         assert!(mlp.trained(), "the blob says it was trained");
         assert_eq!(mlp.widths(), &[9, 8, 4]);
         // Open road, goal dead ahead: the trained network drives forward.
-        let x = dqn_inputs([1400, 1900, 1900], 2000, Some(0.0), Action::Forward);
+        let x = dqn_inputs(9, [1400, 1900, 1900], None, 2000, Some(0.0), Action::Forward);
         let q = mlp.forward(&x);
         let outcomes: Vec<_> = t.episodes.iter().map(|e| (e.outcome, e.steps)).collect();
         assert_eq!(hybridnav_firmware::qlearning::argmax(&q).0, Action::Forward, "{q:?} {outcomes:?}");
@@ -899,7 +932,7 @@ mod tests {
             .into_iter()
             .flat_map(|(f, l, r)| [-1.0f32, 0.0, 1.0].map(move |b| (f, l, r, b)))
             .filter(|(f, l, r, b)| {
-                let x = dqn_inputs([*f, *l, *r], 2000, Some(*b), a);
+                let x = dqn_inputs(mlp.widths()[0], [*f, *l, *r], None, 2000, Some(*b), a);
                 hybridnav_firmware::qlearning::argmax(&mlp.forward(&x)).0 == a
             })
             .count()

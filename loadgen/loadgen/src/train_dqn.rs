@@ -37,6 +37,11 @@ pub struct TrainDqnArgs {
     /// Seed.
     #[arg(long, default_value_t = 9)]
     seed: u64,
+    /// Network inputs: 9 (distances, goal bearing, last action) or 12 (also
+    /// the change of each distance over the last 200 ms).
+    /// Anything else is refused.
+    #[arg(long, default_value_t = 9)]
+    inputs: usize,
     /// Hidden layer widths (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "16,16")]
     hidden: Vec<usize>,
@@ -122,6 +127,7 @@ pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
     let cfg = TrainConfig {
         episodes: a.episodes,
         seed: a.seed,
+        inputs: a.inputs,
         hidden: a.hidden.clone(),
         timeout_s: a.timeout_s,
         gamma: a.gamma,
