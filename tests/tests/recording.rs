@@ -1,8 +1,9 @@
 //! Recordings: `serial-ingress --record` (through `serial.record`) and
 //! `loadgen sim --record` both write captures with both directions, raw and
-//! decoded, that `loadgen replay` replays.
+//! decoded (a topic per message kind, each with a JSON Schema that names its
+//! fields), indexed once closed, that `loadgen replay` replays.
 
-use hybridnav_capture::{Direction, TOPIC_DECODED_MCU_TO_PI, TOPIC_DECODED_PI_TO_MCU};
+use hybridnav_capture::{Direction, TOPIC_MCU_TO_PI, TOPIC_PI_TO_MCU};
 use hybridnav_e2e::*;
 use hybridnav_protocol::*;
 use std::path::Path;
@@ -28,9 +29,25 @@ fn both_directions_raw_and_decoded(cap: &Path) {
         "{:?}",
         c.topics
     );
-    for t in [TOPIC_DECODED_MCU_TO_PI, TOPIC_DECODED_PI_TO_MCU] {
+    for t in ["/mcu/hello", "/mcu/telemetry", "/mcu/trigger", "/pi/advice"] {
         assert!(c.topics.get(t).copied().unwrap_or(0) > 0, "{t} empty: {:?}", c.topics);
     }
+    // Every decoded channel's schema is a JSON Schema of named fields.
+    for (topic, schema) in &c.schemas {
+        if [TOPIC_MCU_TO_PI, TOPIC_PI_TO_MCU].contains(&topic.as_str()) {
+            continue;
+        }
+        let s = schema.as_ref().unwrap_or_else(|| panic!("{topic} has no schema"));
+        assert_eq!(s.encoding, "jsonschema", "{topic}");
+        let v: serde_json::Value = serde_json::from_slice(&s.data).unwrap();
+        let fields = v["properties"].as_object().map(|o| o.len()).unwrap_or(0);
+        assert!(fields >= 3, "{topic}: {} has {fields} named fields", s.name);
+    }
+    // Closed cleanly: indexed chunks and the run's metadata record.
+    let buf = std::fs::read(cap).unwrap();
+    let summary = mcap::Summary::read(&buf).unwrap().expect("a summary section");
+    assert!(!summary.chunk_indexes.is_empty(), "chunked");
+    assert!(summary.metadata_indexes.iter().any(|m| m.name == hybridnav_capture::RUN_METADATA));
 }
 
 #[test]
@@ -81,5 +98,35 @@ fn loadgen_sim_records_a_capture_that_replays() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     both_directions_raw_and_decoded(&cap);
+    the_simulators_view_in_foxglove_types(&cap);
     replays(&cap);
+}
+
+/// The simulator adds the robot, its beams and the map as Foxglove's
+/// well-known types, the run's metadata and the map files as attachments.
+fn the_simulators_view_in_foxglove_types(cap: &Path) {
+    let c = hybridnav_capture::read(cap).unwrap();
+    for (topic, name) in [
+        ("/sim/map", "foxglove.Grid"),
+        ("/sim/pose", "foxglove.PoseInFrame"),
+        ("/tf", "foxglove.FrameTransform"),
+        ("/sim/scan", "foxglove.LaserScan"),
+        ("/sim/events", "foxglove.Log"),
+    ] {
+        assert!(c.topics.get(topic).copied().unwrap_or(0) > 0, "{topic} empty: {:?}", c.topics);
+        assert_eq!(c.schemas[topic].as_ref().map(|s| s.name.as_str()), Some(name), "{topic}");
+    }
+    let buf = std::fs::read(cap).unwrap();
+    let scan = mcap::MessageStream::new(&buf).unwrap().map(Result::unwrap).find(|m| m.channel.topic == "/sim/scan");
+    let scan: serde_json::Value = serde_json::from_slice(&scan.unwrap().data).unwrap();
+    assert_eq!(scan["ranges"].as_array().map(Vec::len), Some(3), "{scan}");
+    let summary = mcap::Summary::read(&buf).unwrap().unwrap();
+    let names: Vec<&str> = summary.attachment_indexes.iter().map(|a| a.name.as_str()).collect();
+    assert!(names.contains(&"barn_241.yaml") && names.contains(&"barn_241.pgm"), "{names:?}");
+    let run = summary.metadata_indexes.iter().find(|m| m.name == hybridnav_capture::RUN_METADATA).unwrap();
+    let run = mcap::read::metadata(&buf, run).unwrap().metadata;
+    assert_eq!(
+        (run["method"].as_str(), run["seed"].as_str(), run["recorder"].as_str()),
+        ("q-rules", "5", "loadgen sim")
+    );
 }

@@ -142,8 +142,13 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     println!("Plain Q-learning, {} episodes among moving obstacles ...", a.episodes);
     let q = sim::run(&SimOptions { q_table: Some(q_table), ..base.clone() })?;
     println!("Q+LLM, {} episodes with the real services and {} ...", a.episodes, base.service_config.llm.model);
-    let llm =
-        sim::run(&SimOptions { method: Method::QLlm, q_table: Some(llm_table), realtime: a.realtime, ..base.clone() })?;
+    let llm = sim::run(&SimOptions {
+        method: Method::QLlm,
+        q_table: Some(llm_table),
+        realtime: a.realtime,
+        record: Some(a.out.join("run.mcap")),
+        ..base.clone()
+    })?;
     let report = serde_json::json!({ "q": q.report, "q-llm": llm.report });
     write_json(&a.out.join("report.json"), &report)?;
     plot::trajectories(
@@ -175,7 +180,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         a.episodes
     );
     println!(
-        "Report: {}/ (report.json, trajectories.svg, trajectories-q.svg, latency.svg, services/services.log)",
+        "Report: {}/ (report.json, trajectories.svg, trajectories-q.svg, latency.svg, services/services.log; \
+         run.mcap: the Q+LLM run's serial traffic, for `loadgen replay` or Foxglove, docs/captures.md)",
         a.out.display()
     );
     println!("Demo took {:.0} s.", t0.elapsed().as_secs_f64());

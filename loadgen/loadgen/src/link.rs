@@ -24,10 +24,16 @@ use crate::decisions::Decisions;
 use crate::latency::Latencies;
 use anyhow::Context;
 use hybridnav_bus::{Subscriber, topic};
+use hybridnav_capture::foxglove as fg;
 use hybridnav_capture::{CaptureWriter, Direction};
 use hybridnav_config::{FeedbackConfig, Labels};
+use hybridnav_firmware::controller::Reading;
 use hybridnav_harness::Link;
 use hybridnav_protocol::{AdviceSource, Decoder, Message};
+use hybridnav_sim::map::Cell;
+use hybridnav_sim::movers::Mover;
+use hybridnav_sim::sensors::BEAM_MOUNT_RAD;
+use hybridnav_sim::{OccupancyGrid, Pose};
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -67,6 +73,103 @@ impl Recorder {
         let writer = CaptureWriter::create(path, "loadgen sim", meta)
             .with_context(|| format!("cannot create capture {}", path.display()))?;
         Ok(Recorder { writer, epoch_ns: hybridnav_capture::now_ns() })
+    }
+
+    /// Attaches the map the run drives on: its YAML and the files beside it
+    /// with the same stem (the image, the start/goal file).
+    pub fn attach_map(&mut self, yaml: &Path) -> anyhow::Result<()> {
+        let (Some(dir), Some(stem)) = (yaml.parent(), yaml.file_stem()) else { return Ok(()) };
+        let mut files: Vec<_> = std::fs::read_dir(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })
+            .with_context(|| format!("cannot list {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.file_stem() == Some(stem))
+            .collect();
+        files.sort();
+        for f in files {
+            let media_type = match f.extension().and_then(|e| e.to_str()) {
+                Some("yaml") => "application/yaml",
+                Some("pgm") => "image/x-portable-graymap",
+                Some("png") => "image/png",
+                _ => "text/plain",
+            };
+            let data = std::fs::read(&f).with_context(|| format!("cannot read {}", f.display()))?;
+            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            self.writer.attach(&name, media_type, self.epoch_ns, data)?;
+        }
+        Ok(())
+    }
+
+    /// Records the map as a Foxglove grid (`/sim/map`, frame `map`: 0 free,
+    /// 100 occupied, 50 unknown per cell), at the start of the recording.
+    pub fn map(&mut self, grid: &OccupancyGrid) -> anyhow::Result<()> {
+        let (w, h) = (grid.width(), grid.height());
+        let mut cells = Vec::with_capacity(w * h);
+        for j in 0..h as i64 {
+            for i in 0..w as i64 {
+                cells.push(match grid.cell(i, j) {
+                    Some(Cell::Occupied) => 100,
+                    Some(Cell::Unknown) => 50,
+                    _ => 0,
+                });
+            }
+        }
+        let o = grid.origin();
+        let g = fg::Grid::of_bytes(self.epoch_ns, "map", (o.x, o.y), grid.resolution(), w as u32, "occupancy", &cells);
+        self.writer.foxglove("/sim/map", self.epoch_ns, &g)?;
+        Ok(())
+    }
+
+    /// Records where the robot is and what its sensors read at simulated time
+    /// `sim_us`: `/sim/pose` (in `map`), `/tf` (`map` → `base_link`), `/sim/scan`
+    /// (the three beams in `base_link`, right to left; a faulty reading as 0),
+    /// and, in the dynamic scenario, `/sim/movers`.
+    pub fn robot(&mut self, sim_us: u64, pose: Pose, tof: &[Reading; 3], movers: &[Mover]) -> anyhow::Result<()> {
+        let t = self.epoch_ns + sim_us * 1000;
+        let ts = fg::Time::from_ns(t);
+        let p = fg::Pose::planar(pose.x, pose.y, pose.theta);
+        self.writer.foxglove("/sim/pose", t, &fg::PoseInFrame { timestamp: ts, frame_id: "map".into(), pose: p })?;
+        let tf = fg::FrameTransform {
+            timestamp: ts,
+            parent_frame_id: "map".into(),
+            child_frame_id: "base_link".into(),
+            translation: p.position,
+            rotation: p.orientation,
+        };
+        self.writer.foxglove("/tf", t, &tf)?;
+        let m = |r: &Reading| r.as_ref().map_or(0.0, |mm| f64::from(*mm) / 1000.0);
+        let scan = fg::LaserScan {
+            timestamp: ts,
+            frame_id: "base_link".into(),
+            pose: fg::Pose::planar(0.0, 0.0, 0.0),
+            start_angle: BEAM_MOUNT_RAD[2],
+            end_angle: BEAM_MOUNT_RAD[1],
+            ranges: vec![m(&tof[2]), m(&tof[0]), m(&tof[1])],
+            intensities: Vec::new(),
+        };
+        self.writer.foxglove("/sim/scan", t, &scan)?;
+        if !movers.is_empty() {
+            let poses = movers
+                .iter()
+                .map(|mv| {
+                    let (at, v) = (mv.position(), mv.velocity());
+                    fg::Pose::planar(at.x, at.y, v.y.atan2(v.x))
+                })
+                .collect();
+            self.writer.foxglove(
+                "/sim/movers",
+                t,
+                &fg::PosesInFrame { timestamp: ts, frame_id: "map".into(), poses },
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Records an event of the run (a trigger, an advice applied, the end of
+    /// an episode) as a Foxglove log line on `/sim/events`.
+    pub fn event(&mut self, sim_us: u64, level: fg::Level, message: String) -> anyhow::Result<()> {
+        let t = self.epoch_ns + sim_us * 1000;
+        self.writer.foxglove("/sim/events", t, &fg::Log::new(t, level, "loadgen sim", message))?;
+        Ok(())
     }
 
     /// Records bytes at simulated time `sim_us`, frame by frame.

@@ -16,13 +16,15 @@ use crate::link::{LinkStats, McuLink, Recorder};
 use crate::oracle::{self, OracleOptions};
 use anyhow::{Context, bail};
 use hybridnav_capture::Direction;
+use hybridnav_capture::foxglove::Level;
 use hybridnav_config::Config;
 use hybridnav_firmware::dqn::{DEFAULT_BLOB, Mlp};
 use hybridnav_firmware::qlearning::{QTABLE_BYTES, QTable};
-use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind};
+use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind, Readings};
 use hybridnav_harness::{Link, Pty, ServiceOptions, ServiceSet};
 use hybridnav_protocol::Situation;
 use hybridnav_sim::metrics::Estimate;
+use hybridnav_sim::movers::Mover;
 use hybridnav_sim::world::episode_seed;
 use hybridnav_sim::{
     EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
@@ -288,6 +290,30 @@ fn ci(e: &Option<Estimate>) -> Option<(f64, f64)> {
     e.as_ref().and_then(|x| x.ci95)
 }
 
+/// What a recording shows of one simulated step besides the serial traffic:
+/// the robot's pose, beams and the movers at 10 Hz, and its events.
+fn view_step(
+    r: &mut Recorder,
+    now_us: u64,
+    step: usize,
+    (pose, readings, movers): (Pose, &Readings, &[Mover]),
+    (trigger, applied, refused): (Option<(u32, Situation)>, Option<u32>, bool),
+) -> anyhow::Result<()> {
+    if step.is_multiple_of(10) {
+        r.robot(now_us, pose, &readings.tof, movers)?;
+    }
+    if let Some((id, s)) = trigger {
+        r.event(now_us, Level::Info, format!("trigger {id}: {}", s.name()))?;
+    }
+    if let Some(id) = applied {
+        r.event(now_us, Level::Info, format!("advice {id} applied"))?;
+    }
+    if refused {
+        r.event(now_us, Level::Warning, "the shield refused the advised action".into())?;
+    }
+    Ok(())
+}
+
 fn outcome_name(o: Outcome) -> &'static str {
     match o {
         Outcome::Success => "success",
@@ -522,6 +548,7 @@ impl Rig<'_> {
             let out = self.ctl.step(&readings, next_us);
             self.g.lat.record("controller_step", t0.elapsed());
             let (motor, trigger, frames) = (out.motor, out.events.trigger, out.frames.to_vec());
+            let (applied, refused) = (out.events.advice_applied, out.events.shield_refused);
             // The oracle forks here: the controller after this step, the world
             // before it moves. The rollouts run after the run (`label_forks`),
             // so that they never take the cores from the model while it answers.
@@ -538,6 +565,9 @@ impl Rig<'_> {
             let res = self.world.step(motor, 0.01);
             let pose = self.world.pose();
             tracker.record(res.time_s, pose);
+            if let Some(r) = self.recorder.as_mut() {
+                view_step(r, next_us, step, (pose, &readings, self.world.movers()), (trigger, applied, refused))?;
+            }
             if let Some((_, s)) = trigger
                 && !training
             {
@@ -548,6 +578,10 @@ impl Rig<'_> {
             }
             step += 1;
             if let (Some(end), Some(outcome)) = (res.end(), res.outcome()) {
+                if let Some(r) = self.recorder.as_mut() {
+                    let level = if outcome == Outcome::Success { Level::Info } else { Level::Warning };
+                    r.event(next_us, level, format!("episode ends: {}", outcome_name(outcome)))?;
+                }
                 let frames = self.ctl.end_episode(end, next_us).to_vec();
                 self.send(frames)?;
                 self.g.sim_s += res.time_s;
@@ -693,8 +727,16 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
     let policy = policy_of(o, &mut setup)?;
     let ctl = controller_of(o, policy, &mut setup)?;
     let services = if o.method.llm() { Some(start_services(o)?) } else { None };
-    let meta = [("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())];
-    let recorder = o.record.as_ref().map(|p| Recorder::create(p, &meta)).transpose()?;
+    let mut meta =
+        vec![("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())];
+    if o.method.llm() {
+        meta.push(("model", o.service_config.llm.model.clone()));
+    }
+    let mut recorder = o.record.as_ref().map(|p| Recorder::create(p, &meta)).transpose()?;
+    if let Some(r) = recorder.as_mut() {
+        r.attach_map(&o.map)?;
+        r.map(&grid)?;
+    }
     let mut rig = Rig { o, world, ctl, services, recorder, g: Gathered::default(), forks: Vec::new() };
     let total = o.train_episodes + o.episodes;
     let bar = progress_bar(o, total);

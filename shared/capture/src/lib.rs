@@ -1,42 +1,111 @@
 //! # hybridnav-capture — serial traffic captures as MCAP
 //!
 //! Owns the capture file format: an MCAP file (the robotics log container that
-//! Foxglove and ROS 2 tools read) holding the bytes that crossed the UART, one
-//! channel per direction, each message the raw bytes of one frame (delimiter
-//! included) or of a run of garbage, exactly as sent or received, with the
-//! time it was sent or received. Replaying the raw channels is byte-exact.
+//! Foxglove and the `mcap` CLI read) holding the bytes that crossed the UART,
+//! one channel per direction, each message the raw bytes of one frame
+//! (delimiter included) or of a run of garbage, exactly as sent or received,
+//! with the time it was sent or received — replaying the raw channels is
+//! byte-exact — and beside them every decoded message as JSON on a topic of
+//! its kind, with a JSON Schema generated from the protocol's types
+//! (`schemars`), so that a viewer can name and plot its fields.
 //!
 //! | topic | message encoding | schema | content |
 //! |---|---|---|---|
-//! | `/serial/mcu_to_pi` | `hybridnav-frame` | none | raw bytes, MCU → Pi |
-//! | `/serial/pi_to_mcu` | `hybridnav-frame` | none | raw bytes, Pi → MCU |
-//! | `/decoded/mcu_to_pi` | `json` | `hybridnav.Message` (jsonschema `{"type":"object"}`) | the decoded message, for viewing |
-//! | `/decoded/pi_to_mcu` | `json` | the same | the decoded message, for viewing |
+//! | `/serial/mcu_to_pi` | `hybridnav-frame` | none (raw bytes) | raw bytes, MCU → Pi |
+//! | `/serial/pi_to_mcu` | `hybridnav-frame` | none (raw bytes) | raw bytes, Pi → MCU |
+//! | `/mcu/hello`, `/mcu/heartbeat`, `/mcu/telemetry`, `/mcu/trigger`, `/mcu/outcome`, `/mcu/horizon` | `json` | `hybridnav.Hello`, … (`jsonschema`) | the decoded message of that kind |
+//! | `/pi/advice` | `json` | `hybridnav.Advice` (`jsonschema`) | the decoded advice |
 //!
 //! `log_time` and `publish_time` are nanoseconds since the Unix epoch: the send
 //! time for the recorder's own direction, the receive time for the other.
-//! Channel metadata of the raw channels: `protocol_version`, `recorder` (who
-//! wrote the file) and free-form keys given at creation. Files are written
-//! without chunks so that everything written before a crash is readable (the
-//! reader tolerates a missing footer).
+//!
+//! Run information: the raw channels' metadata and a metadata record named
+//! [`RUN_METADATA`] hold `protocol_version`, `recorder` (who wrote the file),
+//! `hybridnav_version` and the keys given at creation (e.g. `method`, `seed`,
+//! `map`); files given to [`CaptureWriter::attach`] (e.g. the map) are
+//! attachments.
+//!
+//! **Crash-safe while recording, indexed once closed.** A recording is written
+//! without chunks and flushed every heartbeat, so that everything written
+//! before a crash is readable (the reader tolerates a missing footer; the
+//! `mcap recover` CLI command also reads such a file). [`CaptureWriter::finish`]
+//! then rewrites it, next to it and renamed over it, as zstd-compressed chunks
+//! with message indexes and a summary — what Foxglove seeks in. Older captures
+//! (decoded messages on `/decoded/mcu_to_pi` and `/decoded/pi_to_mcu`, no
+//! chunks) read the same: [`read`] needs only the raw channels.
+
+pub mod foxglove;
 
 use hybridnav_protocol::{Message, PROTOCOL_VERSION};
-use mcap::records::MessageHeader;
+use mcap::records::{MessageHeader, Metadata};
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Raw topic, MCU → Pi.
 pub const TOPIC_MCU_TO_PI: &str = "/serial/mcu_to_pi";
 /// Raw topic, Pi → MCU.
 pub const TOPIC_PI_TO_MCU: &str = "/serial/pi_to_mcu";
-/// Decoded topic, MCU → Pi.
-pub const TOPIC_DECODED_MCU_TO_PI: &str = "/decoded/mcu_to_pi";
-/// Decoded topic, Pi → MCU.
-pub const TOPIC_DECODED_PI_TO_MCU: &str = "/decoded/pi_to_mcu";
 /// Message encoding of the raw topics.
 pub const RAW_ENCODING: &str = "hybridnav-frame";
+/// Uncompressed bytes per chunk of a finished capture: small, so that damage
+/// to a file (a truncation, a corrupt chunk) loses little — about 9 s of a
+/// simulated run's telemetry and its decoded JSON; the reader keeps every
+/// chunk before the damage.
+pub const CHUNK_SIZE: u64 = 64 * 1024;
+/// The name of the metadata record that describes the run.
+pub const RUN_METADATA: &str = "run";
+
+/// The decoded topics: per message kind ([`Message::kind`]), its topic.
+pub const DECODED_TOPICS: [(&str, &str); 7] = [
+    ("hello", "/mcu/hello"),
+    ("heartbeat", "/mcu/heartbeat"),
+    ("telemetry", "/mcu/telemetry"),
+    ("trigger", "/mcu/trigger"),
+    ("outcome", "/mcu/outcome"),
+    ("horizon", "/mcu/horizon"),
+    ("advice", "/pi/advice"),
+];
+
+/// The topic of a decoded message.
+pub fn decoded_topic(m: &Message) -> &'static str {
+    DECODED_TOPICS.iter().find(|(k, _)| *k == m.kind()).map_or("/mcu/unknown", |(_, t)| t)
+}
+
+/// The JSON Schema of each decoded topic's messages: `(schema name, schema)`,
+/// generated from the protocol's types.
+fn decoded_schema(kind: &str) -> (String, schemars::Schema) {
+    use hybridnav_protocol as p;
+    let schema = match kind {
+        "hello" => schemars::schema_for!(p::Hello),
+        "heartbeat" => schemars::schema_for!(p::Heartbeat),
+        "telemetry" => schemars::schema_for!(p::Telemetry),
+        "trigger" => schemars::schema_for!(p::Trigger),
+        "outcome" => schemars::schema_for!(p::Outcome),
+        "horizon" => schemars::schema_for!(p::Horizon),
+        _ => schemars::schema_for!(p::Advice),
+    };
+    let mut name = kind.to_string();
+    if let Some(c) = name.get_mut(0..1) {
+        c.make_ascii_uppercase();
+    }
+    (format!("hybridnav.{name}"), schema)
+}
+
+/// The body of a decoded message as its topic carries it: the message's own
+/// fields (not wrapped in its kind).
+fn decoded_json(m: &Message) -> Result<Vec<u8>, serde_json::Error> {
+    match m {
+        Message::Hello(x) => serde_json::to_vec(x),
+        Message::Heartbeat(x) => serde_json::to_vec(x),
+        Message::Telemetry(x) => serde_json::to_vec(x),
+        Message::Trigger(x) => serde_json::to_vec(x),
+        Message::Advice(x) => serde_json::to_vec(x),
+        Message::Outcome(x) => serde_json::to_vec(x),
+        Message::Horizon(x) => serde_json::to_vec(x),
+    }
+}
 
 /// Why a capture could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -52,6 +121,9 @@ pub enum CaptureError {
     /// The MCAP layer.
     #[error("mcap: {0}")]
     Mcap(#[from] mcap::McapError),
+    /// A message or schema could not be written as JSON.
+    #[error("json: {0}")]
+    Json(serde_json::Error),
     /// Not a hybridnav capture (no raw channels).
     #[error("{0}: no hybridnav serial channels")]
     NotACapture(String),
@@ -77,17 +149,100 @@ pub struct Record {
     pub bytes: Vec<u8>,
 }
 
+/// A file to attach to a capture.
+#[derive(Debug, Clone)]
+struct Attached {
+    name: String,
+    media_type: String,
+    data: Vec<u8>,
+    t_ns: u64,
+}
+
+/// What a channel is: enough to register it again in the same order.
+#[derive(Debug, Clone)]
+struct ChannelSpec {
+    topic: String,
+    encoding: &'static str,
+    /// Schema name and data (`jsonschema`), or none (raw bytes).
+    schema: Option<(String, Vec<u8>)>,
+    meta: BTreeMap<String, String>,
+}
+
+/// The channels of a capture, as registered in a writer, in order: the two
+/// raw ones, the decoded ones in [`DECODED_TOPICS`] order, then any added
+/// on first use (the simulator's Foxglove topics).
+struct Channels {
+    specs: Vec<ChannelSpec>,
+    ids: Vec<u16>,
+}
+
+impl Channels {
+    /// The raw channels (with `meta`) and the decoded ones (with their schemas).
+    fn base(meta: &BTreeMap<String, String>) -> Result<Vec<ChannelSpec>, CaptureError> {
+        let mut specs: Vec<ChannelSpec> = [TOPIC_MCU_TO_PI, TOPIC_PI_TO_MCU]
+            .into_iter()
+            .map(|t| ChannelSpec { topic: t.into(), encoding: RAW_ENCODING, schema: None, meta: meta.clone() })
+            .collect();
+        for (kind, topic) in DECODED_TOPICS {
+            let (name, schema) = decoded_schema(kind);
+            let data = serde_json::to_vec(&schema).map_err(CaptureError::Json)?;
+            specs.push(ChannelSpec {
+                topic: topic.into(),
+                encoding: "json",
+                schema: Some((name, data)),
+                meta: BTreeMap::new(),
+            });
+        }
+        Ok(specs)
+    }
+
+    /// Registers `specs` in `writer`, in order.
+    fn register<W: std::io::Write + std::io::Seek>(
+        writer: &mut mcap::Writer<W>,
+        specs: Vec<ChannelSpec>,
+    ) -> Result<Channels, CaptureError> {
+        let mut c = Channels { specs: Vec::new(), ids: Vec::new() };
+        for spec in specs {
+            c.add(writer, spec)?;
+        }
+        Ok(c)
+    }
+
+    /// Registers one more channel; its id.
+    fn add<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        writer: &mut mcap::Writer<W>,
+        spec: ChannelSpec,
+    ) -> Result<u16, CaptureError> {
+        let schema_id = match &spec.schema {
+            Some((name, data)) => writer.add_schema(name, "jsonschema", data)?,
+            None => 0,
+        };
+        let id = writer.add_channel(schema_id, &spec.topic, spec.encoding, &spec.meta)?;
+        self.specs.push(spec);
+        self.ids.push(id);
+        Ok(id)
+    }
+
+    /// The channel of `topic` in this writer.
+    fn of(&self, topic: &str) -> Option<u16> {
+        self.specs.iter().position(|s| s.topic == topic).map(|i| self.ids[i])
+    }
+}
+
 /// Writes a capture.
 pub struct CaptureWriter {
     writer: mcap::Writer<BufWriter<File>>,
-    raw: [u16; 2],
-    decoded: [u16; 2],
+    path: PathBuf,
+    channels: Channels,
+    meta: BTreeMap<String, String>,
+    attached: Vec<Attached>,
     seq: u32,
 }
 
 impl CaptureWriter {
     /// Creates `path`. `recorder` names the writer (e.g. `loadgen sim`);
-    /// `extra` is added to the raw channels' metadata.
+    /// `extra` is added to the run's metadata.
     pub fn create(path: &Path, recorder: &str, extra: &[(&str, String)]) -> Result<Self, CaptureError> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)
@@ -95,28 +250,21 @@ impl CaptureWriter {
         }
         let file =
             File::create(path).map_err(|source| CaptureError::Io { path: path.display().to_string(), source })?;
-        let mut writer = mcap::WriteOptions::new()
-            .use_chunks(false)
-            .profile("hybridnav")
-            .library(concat!("hybridnav-capture ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))?;
+        let mut writer = Self::options().use_chunks(false).create(BufWriter::new(file))?;
         let mut meta = BTreeMap::new();
         meta.insert("protocol_version".to_string(), PROTOCOL_VERSION.to_string());
         meta.insert("recorder".to_string(), recorder.to_string());
+        meta.insert("hybridnav_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
         for (k, v) in extra {
             meta.insert((*k).to_string(), v.clone());
         }
-        let raw = [
-            writer.add_channel(0, TOPIC_MCU_TO_PI, RAW_ENCODING, &meta)?,
-            writer.add_channel(0, TOPIC_PI_TO_MCU, RAW_ENCODING, &meta)?,
-        ];
-        let schema = writer.add_schema("hybridnav.Message", "jsonschema", br#"{"type":"object"}"#)?;
-        let none = BTreeMap::new();
-        let decoded = [
-            writer.add_channel(schema, TOPIC_DECODED_MCU_TO_PI, "json", &none)?,
-            writer.add_channel(schema, TOPIC_DECODED_PI_TO_MCU, "json", &none)?,
-        ];
-        Ok(Self { writer, raw, decoded, seq: 0 })
+        let channels = Channels::register(&mut writer, Channels::base(&meta)?)?;
+        writer.write_metadata(&Metadata { name: RUN_METADATA.into(), metadata: meta.clone() })?;
+        Ok(Self { writer, path: path.to_path_buf(), channels, meta, attached: Vec::new(), seq: 0 })
+    }
+
+    fn options() -> mcap::WriteOptions {
+        mcap::WriteOptions::new().profile("hybridnav").library(concat!("hybridnav-capture ", env!("CARGO_PKG_VERSION")))
     }
 
     fn put(&mut self, channel_id: u16, t_ns: u64, data: &[u8]) -> Result<(), CaptureError> {
@@ -128,13 +276,43 @@ impl CaptureWriter {
 
     /// Records raw bytes.
     pub fn raw(&mut self, d: Direction, t_ns: u64, bytes: &[u8]) -> Result<(), CaptureError> {
-        self.put(self.raw[d as usize], t_ns, bytes)
+        self.put(self.channels.ids[d as usize], t_ns, bytes)
     }
 
-    /// Records a decoded message as JSON.
-    pub fn decoded(&mut self, d: Direction, t_ns: u64, msg: &Message) -> Result<(), CaptureError> {
-        let json = serde_json::to_vec(msg).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}").into_bytes());
-        self.put(self.decoded[d as usize], t_ns, &json)
+    /// Records a decoded message as JSON on its kind's topic (the direction
+    /// is the kind's own: advice goes Pi → MCU, the rest MCU → Pi).
+    pub fn decoded(&mut self, _d: Direction, t_ns: u64, msg: &Message) -> Result<(), CaptureError> {
+        let json = decoded_json(msg).map_err(CaptureError::Json)?;
+        let channel = self.channels.of(decoded_topic(msg)).unwrap_or(self.channels.ids[2]);
+        self.put(channel, t_ns, &json)
+    }
+
+    /// Records a Foxglove well-known message on `topic` (registered with its
+    /// schema on first use; see [`foxglove`]).
+    pub fn foxglove<T: foxglove::FoxgloveType>(&mut self, topic: &str, t_ns: u64, msg: &T) -> Result<(), CaptureError> {
+        let channel = match self.channels.of(topic) {
+            Some(id) => id,
+            None => {
+                let schema = serde_json::to_vec(&schemars::schema_for!(T)).map_err(CaptureError::Json)?;
+                let spec = ChannelSpec {
+                    topic: topic.into(),
+                    encoding: "json",
+                    schema: Some((T::NAME.into(), schema)),
+                    meta: BTreeMap::new(),
+                };
+                self.channels.add(&mut self.writer, spec)?
+            }
+        };
+        let json = serde_json::to_vec(msg).map_err(CaptureError::Json)?;
+        self.put(channel, t_ns, &json)
+    }
+
+    /// Attaches a file (e.g. the map the run drove on) under `name`.
+    pub fn attach(&mut self, name: &str, media_type: &str, t_ns: u64, data: Vec<u8>) -> Result<(), CaptureError> {
+        let a = Attached { name: name.into(), media_type: media_type.into(), data, t_ns };
+        self.writer.attach(&attachment(&a))?;
+        self.attached.push(a);
+        Ok(())
     }
 
     /// Pushes buffered records to the file (they stay readable after a crash).
@@ -143,11 +321,60 @@ impl CaptureWriter {
         Ok(())
     }
 
-    /// Writes the footer and closes the file.
+    /// Writes the footer and closes the file, then rewrites it as indexed,
+    /// zstd-compressed chunks (see the crate docs). Should the rewrite fail,
+    /// the unchunked file stays, whole, and the error says why.
     pub fn finish(mut self) -> Result<(), CaptureError> {
         self.writer.finish()?;
-        Ok(())
+        drop(self.writer);
+        compact(&self.path, &self.meta, self.channels.specs, &self.attached)
     }
+}
+
+fn attachment(a: &Attached) -> mcap::Attachment<'_> {
+    mcap::Attachment {
+        log_time: a.t_ns,
+        create_time: a.t_ns,
+        name: a.name.clone(),
+        media_type: a.media_type.clone(),
+        data: std::borrow::Cow::Borrowed(&a.data),
+    }
+}
+
+/// Rewrites the closed capture at `path` as indexed zstd chunks: the same
+/// channels, schemas, messages (in file order), metadata and attachments.
+fn compact(
+    path: &Path,
+    meta: &BTreeMap<String, String>,
+    specs: Vec<ChannelSpec>,
+    attached: &[Attached],
+) -> Result<(), CaptureError> {
+    let io = |p: &Path| {
+        let p = p.display().to_string();
+        move |source| CaptureError::Io { path: p, source }
+    };
+    let buf = std::fs::read(path).map_err(io(path))?;
+    let tmp = path.with_extension("mcap.compacting");
+    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let mut w = CaptureWriter::options()
+        .use_chunks(true)
+        .chunk_size(Some(CHUNK_SIZE))
+        .compression(Some(mcap::Compression::Zstd))
+        .create(BufWriter::new(file))?;
+    let channels = Channels::register(&mut w, specs)?;
+    w.write_metadata(&Metadata { name: RUN_METADATA.into(), metadata: meta.clone() })?;
+    for a in attached {
+        w.attach(&attachment(a))?;
+    }
+    for m in mcap::MessageStream::new(&buf)? {
+        let m = m?;
+        let Some(channel_id) = channels.of(&m.channel.topic) else { continue };
+        let h = MessageHeader { channel_id, sequence: m.sequence, log_time: m.log_time, publish_time: m.publish_time };
+        w.write_to_known_channel(&h, &m.data)?;
+    }
+    w.finish()?;
+    drop(w);
+    std::fs::rename(&tmp, path).map_err(io(path))
 }
 
 /// What a capture holds.
@@ -162,6 +389,20 @@ pub struct Capture {
     pub damaged: Option<String>,
     /// Messages read per topic, every topic (raw and decoded).
     pub topics: BTreeMap<String, u64>,
+    /// The schema of every topic that had a message (`None`: schemaless, as
+    /// the raw channels are).
+    pub schemas: BTreeMap<String, Option<SchemaInfo>>,
+}
+
+/// A channel's schema as the file holds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaInfo {
+    /// Its name, e.g. `hybridnav.Telemetry`.
+    pub name: String,
+    /// Its encoding, e.g. `jsonschema`.
+    pub encoding: String,
+    /// The schema itself.
+    pub data: Vec<u8>,
 }
 
 impl Capture {
@@ -192,6 +433,13 @@ pub fn read(path: &Path) -> Result<Capture, CaptureError> {
             Err(e) => return Err(e.into()),
         };
         *cap.topics.entry(m.channel.topic.clone()).or_default() += 1;
+        cap.schemas.entry(m.channel.topic.clone()).or_insert_with(|| {
+            m.channel.schema.as_ref().map(|s| SchemaInfo {
+                name: s.name.clone(),
+                encoding: s.encoding.clone(),
+                data: s.data.to_vec(),
+            })
+        });
         let direction = match m.channel.topic.as_str() {
             TOPIC_MCU_TO_PI => Direction::McuToPi,
             TOPIC_PI_TO_MCU => Direction::PiToMcu,
@@ -223,22 +471,30 @@ mod tests {
     fn a_truncated_capture_keeps_every_record_before_the_damage() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.mcap");
+        let n = 20_000u64;
+        let bytes = |i: u64| [1, 2, (i >> 8) as u8 | 1, i as u8 | 1, 0];
+        // Unchunked (as while recording, or after a crash) and chunked (finished).
         let mut w = CaptureWriter::create(&path, "test", &[]).unwrap();
-        for i in 0..50u64 {
-            w.raw(Direction::McuToPi, 1000 + i, &[1, 2, 3, i as u8, 0]).unwrap();
+        for i in 0..n {
+            w.raw(Direction::McuToPi, 1000 + i, &bytes(i)).unwrap();
         }
+        w.flush().unwrap();
+        let unchunked = std::fs::read(&path).unwrap();
         w.finish().unwrap();
-        let whole = std::fs::read(&path).unwrap();
+        let chunked = std::fs::read(&path).unwrap();
         assert!(read(&path).unwrap().damaged.is_none());
-        // Cut in the middle of the records: the ones before the cut survive.
-        std::fs::write(&path, &whole[..whole.len() / 2]).unwrap();
-        let c = read(&path).unwrap();
-        assert!(c.damaged.is_some(), "the cut is reported");
-        assert!(c.records.len() > 5 && c.records.len() < 50, "{}", c.records.len());
-        assert!(c.records.iter().enumerate().all(|(i, r)| r.bytes == [1, 2, 3, i as u8, 0]));
-        // Nothing readable at all is an error, not an empty capture.
-        std::fs::write(&path, &whole[..40]).unwrap();
-        assert!(read(&path).is_err());
+        for whole in [unchunked, chunked] {
+            // Cut in the middle of the records: the ones before the cut survive.
+            std::fs::write(&path, &whole[..whole.len() / 2]).unwrap();
+            let c = read(&path).unwrap();
+            assert!(c.damaged.is_some(), "the cut is reported");
+            let kept = c.records.len() as u64;
+            assert!(kept > n / 4 && kept < n, "{kept}");
+            assert!(c.records.iter().enumerate().all(|(i, r)| r.bytes == bytes(i as u64)));
+            // Nothing readable at all is an error, not an empty capture.
+            std::fs::write(&path, &whole[..40]).unwrap();
+            assert!(read(&path).is_err());
+        }
     }
 
     #[test]
@@ -269,6 +525,96 @@ mod tests {
         assert_eq!(c.metadata.get("method").map(String::as_str), Some("q"));
         assert_eq!(c.metadata.get("protocol_version").map(String::as_str), Some("1"));
         assert_eq!(c.direction(Direction::PiToMcu).count(), 1);
+    }
+
+    fn telemetry() -> Message {
+        Message::Telemetry(hybridnav_protocol::Telemetry {
+            seq: 3,
+            t_us: 30_000,
+            distances_mm: [400, 1200, 2000],
+            state: 7,
+            action: hybridnav_protocol::Action::Left,
+            reward: -0.5,
+            q: [0.1, 0.2, 0.3, 0.4],
+            epsilon: 0.2,
+            alpha: 0.1,
+            speed: 0.7,
+            episode: 1,
+            step: 3,
+            flags: 0,
+        })
+    }
+
+    /// The field names a JSON Schema declares at its top level.
+    fn schema_fields(data: &[u8]) -> Vec<String> {
+        let v: serde_json::Value = serde_json::from_slice(data).unwrap();
+        v["properties"].as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default()
+    }
+
+    #[test]
+    fn decoded_messages_go_to_their_kinds_topic_with_a_schema_that_names_their_fields() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.mcap");
+        let hb = Message::Heartbeat(Heartbeat {
+            firmware: FIRMWARE_VERSION,
+            uptime_ms: 5,
+            counters: McuCounters::default(),
+        });
+        let advice = Message::Advice(hybridnav_protocol::Advice { advice_id: 4, ttl_ms: 500, ..Default::default() });
+        let mut w = CaptureWriter::create(&path, "test", &[]).unwrap();
+        for (i, m) in [&hb, &telemetry(), &advice].into_iter().enumerate() {
+            w.raw(Direction::McuToPi, i as u64, &encode_to_vec(m).unwrap()).unwrap();
+            w.decoded(Direction::McuToPi, i as u64, m).unwrap();
+        }
+        w.finish().unwrap();
+        let c = read(&path).unwrap();
+        for topic in ["/mcu/heartbeat", "/mcu/telemetry", "/pi/advice"] {
+            assert_eq!(c.topics.get(topic), Some(&1), "{:?}", c.topics);
+        }
+        assert_eq!(c.schemas[TOPIC_MCU_TO_PI], None, "the raw channel carries bytes");
+        let tel = c.schemas["/mcu/telemetry"].as_ref().expect("a schema");
+        assert_eq!((tel.name.as_str(), tel.encoding.as_str()), ("hybridnav.Telemetry", "jsonschema"));
+        let fields = schema_fields(&tel.data);
+        for f in ["distances_mm", "q", "epsilon", "action", "flags"] {
+            assert!(fields.iter().any(|x| x == f), "{f} not in {fields:?}");
+        }
+        assert!(schema_fields(&c.schemas["/pi/advice"].as_ref().unwrap().data).iter().any(|f| f == "actions"));
+        // The message is the struct's own fields, which the schema names.
+        let buf = std::fs::read(&path).unwrap();
+        let m =
+            mcap::MessageStream::new(&buf).unwrap().map(Result::unwrap).find(|m| m.channel.topic == "/mcu/telemetry");
+        let v: serde_json::Value = serde_json::from_slice(&m.unwrap().data).unwrap();
+        assert_eq!(v["distances_mm"][0], 400);
+        assert!(v.as_object().unwrap().keys().all(|k| fields.contains(k)), "{v}");
+    }
+
+    #[test]
+    fn a_finished_capture_is_indexed_zstd_chunks_with_the_run_and_its_attachments() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.mcap");
+        let mut w = CaptureWriter::create(&path, "test", &[("method", "q".into())]).unwrap();
+        w.attach("barn_1.yaml", "application/yaml", 0, b"resolution: 0.15\n".to_vec()).unwrap();
+        for i in 0..200u64 {
+            w.raw(Direction::McuToPi, 1000 + i, &encode_to_vec(&telemetry()).unwrap()).unwrap();
+            w.decoded(Direction::McuToPi, 1000 + i, &telemetry()).unwrap();
+        }
+        w.finish().unwrap();
+        let buf = std::fs::read(&path).unwrap();
+        let summary = mcap::Summary::read(&buf).unwrap().expect("a summary");
+        assert!(!summary.chunk_indexes.is_empty(), "chunked");
+        assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
+        assert!(summary.stats.as_ref().is_some_and(|s| s.message_count == 400));
+        let run = summary.metadata_indexes.iter().find(|m| m.name == RUN_METADATA).expect("the run's record");
+        let run = mcap::read::metadata(&buf, run).unwrap();
+        assert_eq!(run.metadata.get("method").map(String::as_str), Some("q"));
+        assert_eq!(run.metadata.get("recorder").map(String::as_str), Some("test"));
+        let att = summary.attachment_indexes.iter().find(|a| a.name == "barn_1.yaml").expect("the attachment");
+        assert_eq!(&*mcap::read::attachment(&buf, att).unwrap().data, b"resolution: 0.15\n");
+        // And the raw records read back as written.
+        let c = read(&path).unwrap();
+        assert_eq!(c.records.len(), 200);
+        assert!(c.records.iter().enumerate().all(|(i, r)| r.t_ns == 1000 + i as u64));
+        assert!(!dir.path().join("c.mcap.compacting").exists());
     }
 
     #[test]

@@ -22,6 +22,7 @@ pub const MAX_REWARDS: usize = 8;
 
 /// One of the robot's four discrete actions (wire: variant index 0..=3).
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Hash, PartialOrd, Ord)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[repr(u8)]
 pub enum Action {
     /// Both wheels forward.
@@ -75,6 +76,7 @@ impl Action {
 /// The declaration order is the priority order: when several fire in one step,
 /// the first wins, and the llm-worker serves queued requests in this order.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Hash, PartialOrd, Ord)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[repr(u8)]
 pub enum Situation {
     /// A reading is critically close.
@@ -142,6 +144,7 @@ impl Situation {
 
 /// Which policy runs on the MCU.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Hash)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[repr(u8)]
 pub enum Policy {
     /// Tabular Q-learning, learning on-line.
@@ -162,6 +165,7 @@ impl Policy {
 
 /// Periodic state of the control loop (rate-limited, see the firmware docs).
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Telemetry {
     /// Telemetry sequence number; gaps mean frames skipped by the link budget or lost.
     pub seq: u32,
@@ -207,6 +211,7 @@ impl TelemetryFlags {
 
 /// A request for help from the Pi.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Trigger {
     /// Trigger id, unique per boot (see [`Hello::boot_id`]).
     pub id: u32,
@@ -239,6 +244,7 @@ impl Trigger {
 
 /// One (state, action) Q entry.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct QEntry {
     /// State id.
     pub state: u8,
@@ -250,6 +256,7 @@ pub struct QEntry {
 
 /// The situation-specific values of a [`Trigger`]: only what its prompt needs.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub enum TriggerContext {
     /// Which readings are critical.
     HighRiskAvoidance {
@@ -261,8 +268,10 @@ pub enum TriggerContext {
     /// The repeating window.
     DeadlockResolution {
         /// Recent states, oldest first (one per agent step).
+        #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<u8>"))]
         recent_states: Vec<u8, MAX_WINDOW>,
         /// Recent actions, oldest first.
+        #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<Action>"))]
         recent_actions: Vec<Action, MAX_WINDOW>,
         /// Progress toward the goal over the window in mm (negative: moved away).
         progress_mm: i16,
@@ -270,6 +279,7 @@ pub enum TriggerContext {
     /// The policy is unsure.
     NavigationOptimization {
         /// Recent actions, oldest first.
+        #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<Action>"))]
         recent_actions: Vec<Action, MAX_WINDOW>,
         /// Best minus second-best Q-value.
         margin: f32,
@@ -277,6 +287,7 @@ pub enum TriggerContext {
     /// Underperforming Q entries.
     QTableEnhancement {
         /// The lowest Q entries among recently visited states.
+        #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<QEntry>"))]
         low_q: Vec<QEntry, MAX_LOW_Q>,
     },
     /// Exploration may need to change.
@@ -284,6 +295,7 @@ pub enum TriggerContext {
         /// Current ε.
         epsilon: f32,
         /// Mean reward of recent agent-step windows, oldest first.
+        #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<f32>"))]
         recent_rewards: Vec<f32, MAX_REWARDS>,
     },
     /// The learning rate may need to change.
@@ -321,6 +333,7 @@ impl TriggerContext {
 
 /// Who produced an advice.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Hash, Default)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[repr(u8)]
 pub enum AdviceSource {
     /// The language model, first answer.
@@ -351,6 +364,7 @@ impl AdviceSource {
 
 /// A Q-value adjustment.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct QAdjust {
     /// State id.
     pub state: u8,
@@ -362,6 +376,7 @@ pub struct QAdjust {
 
 /// The Pi's answer to a trigger.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug, Default)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Advice {
     /// Advice id, unique per Pi session.
     pub advice_id: u32,
@@ -372,11 +387,13 @@ pub struct Advice {
     /// Who produced it.
     pub source: AdviceSource,
     /// Actions to drive, in order; the sequence lasts `ttl_ms` in total.
+    #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<Action>"))]
     pub actions: Vec<Action, MAX_ADVICE_ACTIONS>,
     /// Time to live of the action sequence, or the evaluation window of
     /// parameter-only advice, in ms.
     pub ttl_ms: u16,
     /// Q-value adjustments.
+    #[cfg_attr(feature = "schema", schemars(with = "std::vec::Vec<QAdjust>"))]
     pub q_adjust: Vec<QAdjust, MAX_Q_ADJUST>,
     /// New exploration rate.
     pub epsilon: Option<f32>,
@@ -388,6 +405,7 @@ pub struct Advice {
 
 /// The measured effect of an applied advice.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Outcome {
     /// The advice it measures.
     pub advice_id: u32,
@@ -407,6 +425,7 @@ pub struct Outcome {
 
 /// How a [`Horizon`] ended.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Default)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[repr(u8)]
 pub enum HorizonEnd {
     /// The horizon ran its full length; the episode goes on.
@@ -425,6 +444,7 @@ pub enum HorizonEnd {
 /// Pi labels the advice. One per trigger; see the firmware's `horizon` module
 /// for the measurement and the labels.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Horizon {
     /// The trigger it follows.
     pub trigger_id: u32,
@@ -450,6 +470,7 @@ pub struct Horizon {
 
 /// Firmware version, semantic.
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct FirmwareVersion {
     /// Major.
     pub major: u8,
@@ -461,6 +482,7 @@ pub struct FirmwareVersion {
 
 /// Sent once at boot (and after a link resync).
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Hello {
     /// Firmware version.
     pub firmware: FirmwareVersion,
@@ -474,6 +496,7 @@ pub struct Hello {
 
 /// MCU-side counters carried by [`Heartbeat`].
 #[derive(Serialize, Deserialize, Clone, Copy, PartialEq, Eq, Debug, Default)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct McuCounters {
     /// Frames received from the Pi and decoded.
     pub rx_frames: u32,
@@ -495,6 +518,7 @@ pub struct McuCounters {
 
 /// Sent once a second.
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Heartbeat {
     /// Firmware version.
     pub firmware: FirmwareVersion,
@@ -506,6 +530,7 @@ pub struct Heartbeat {
 
 /// Everything that crosses the link (wire: variant index, then the payload).
 #[derive(Serialize, Deserialize, Clone, PartialEq, Debug)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub enum Message {
     /// MCU → Pi, at boot.
     Hello(Hello),
