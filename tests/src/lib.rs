@@ -43,7 +43,7 @@ pub fn base_config() -> Config {
 
 /// Fails with a clear message when the binaries have not been built.
 pub fn require_binaries() {
-    for b in ["hybridnav", "serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator"] {
+    for b in ["hybridnav", "serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator", "hybridnav-viz"] {
         let p = default_bin_dir().join(b);
         assert!(p.is_file(), "{} is missing: run `cargo build --workspace --bins` first (make test does)", p.display());
     }
@@ -65,9 +65,15 @@ impl Rig {
     /// Starts the services with `config` and waits for them (and, when
     /// `model_warm`, for the model's warm-up).
     pub fn start(config: Config, tag: &str, model_warm: bool) -> Rig {
+        Rig::start_with(config, tag, model_warm, &[])
+    }
+
+    /// [`Rig::start`] with more arguments of `hybridnav up` (e.g. `--viz`).
+    pub fn start_with(config: Config, tag: &str, model_warm: bool, up_args: &[&str]) -> Rig {
         require_binaries();
         let dir = tempfile::tempdir().expect("temp dir");
-        let opts = ServiceOptions::new(config, dir.path(), tag);
+        let mut opts = ServiceOptions::new(config, dir.path(), tag);
+        opts.up_args = up_args.iter().map(|a| a.to_string()).collect();
         let (services, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(60), model_warm)
             .unwrap_or_else(|e| panic!("services did not start: {e}"));
         let mcu = TestMcu::new(&pty);

@@ -141,12 +141,14 @@ pub struct ServiceOptions {
     pub bin_dir: PathBuf,
     /// A tag for the namespace.
     pub tag: String,
+    /// More arguments of `hybridnav up` (e.g. `--viz`).
+    pub up_args: Vec<String>,
 }
 
 impl ServiceOptions {
     /// Defaults: the given config, binaries next to this executable.
     pub fn new(config: Config, work_dir: impl Into<PathBuf>, tag: &str) -> Self {
-        Self { config, work_dir: work_dir.into(), bin_dir: default_bin_dir(), tag: tag.into() }
+        Self { config, work_dir: work_dir.into(), bin_dir: default_bin_dir(), tag: tag.into(), up_args: Vec::new() }
     }
 }
 
@@ -161,6 +163,7 @@ pub struct ServiceSet {
     pub log_path: PathBuf,
     bin_dir: PathBuf,
     port: String,
+    up_args: Vec<String>,
 }
 
 impl ServiceSet {
@@ -183,6 +186,7 @@ impl ServiceSet {
             log_path,
             bin_dir: opts.bin_dir.clone(),
             port: port.to_string(),
+            up_args: opts.up_args.clone(),
         };
         set.spawn()?;
         Ok(set)
@@ -214,6 +218,7 @@ impl ServiceSet {
             .arg("--config")
             .arg(&self.config_path)
             .args(["up", "--port", &self.port])
+            .args(&self.up_args)
             .stdin(Stdio::null())
             .stdout(log)
             .stderr(err)

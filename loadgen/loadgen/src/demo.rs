@@ -44,6 +44,10 @@ pub struct DemoArgs {
     /// Run the Q+LLM episodes at wall-clock speed.
     #[arg(long)]
     realtime: bool,
+    /// Serve the Q+LLM run live to Foxglove (ws://HOST:PORT, default
+    /// 127.0.0.1:8765; best with --realtime).
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    viz: Option<String>,
 }
 
 fn f(v: Option<f64>, pct: bool) -> String {
@@ -147,6 +151,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         q_table: Some(llm_table),
         realtime: a.realtime,
         record: Some(a.out.join("run.mcap")),
+        viz: a.viz.clone(),
         ..base.clone()
     })?;
     let report = serde_json::json!({ "q": q.report, "q-llm": llm.report });

@@ -23,14 +23,13 @@
 use crate::decisions::Decisions;
 use crate::latency::Latencies;
 use anyhow::Context;
-use hybridnav_bus::{Subscriber, topic};
+use hybridnav_bus::{BusSimPose, Publisher, Subscriber, topic};
 use hybridnav_capture::foxglove as fg;
 use hybridnav_capture::{CaptureWriter, Direction};
 use hybridnav_config::{FeedbackConfig, Labels};
 use hybridnav_firmware::controller::Reading;
 use hybridnav_harness::Link;
 use hybridnav_protocol::{AdviceSource, Decoder, Message};
-use hybridnav_sim::map::Cell;
 use hybridnav_sim::movers::Mover;
 use hybridnav_sim::sensors::BEAM_MOUNT_RAD;
 use hybridnav_sim::{OccupancyGrid, Pose};
@@ -58,6 +57,37 @@ pub fn advice_in(rx: &mut Decoder, bytes: &[u8]) -> Vec<hybridnav_protocol::Advi
 pub fn decode(frame: &[u8]) -> Option<Message> {
     let mut d: Decoder = Decoder::new();
     d.feed(frame).find_map(Result::ok)
+}
+
+/// The simulated robot as the live view's bus topic carries it.
+pub fn sim_pose(t_ns: u64, pose: Pose, tof: &[Reading; 3], movers: &[Mover]) -> BusSimPose {
+    let mut p = BusSimPose {
+        t_ns,
+        pose: [pose.x, pose.y, pose.theta],
+        ranges_mm: tof.each_ref().map(|r| r.as_ref().map_or(0, |mm| *mm)),
+        n_movers: movers.len().min(hybridnav_bus::MAX_SIM_MOVERS) as u8,
+        side_rad: BEAM_MOUNT_RAD[1] as f32,
+        ..BusSimPose::default()
+    };
+    for (slot, m) in p.movers.iter_mut().zip(movers) {
+        let (at, v) = (m.position(), m.velocity());
+        *slot = [at.x as f32, at.y as f32, v.y.atan2(v.x) as f32];
+    }
+    p
+}
+
+/// The Foxglove messages of a [`BusSimPose`] at `t_ns` (the capture's and the
+/// live view's).
+pub fn robot_of(p: &BusSimPose, t_ns: u64) -> anyhow::Result<Vec<fg::Encoded>> {
+    let pose = (p.pose[0], p.pose[1], p.pose[2]);
+    Ok(fg::robot_view(t_ns, pose, p.ranges_m(), f64::from(p.side_rad), &p.movers())?)
+}
+
+/// The map as the Foxglove grid of `/sim/map`.
+pub fn map_of(grid: &OccupancyGrid, t_ns: u64) -> anyhow::Result<fg::Encoded> {
+    let o = grid.origin();
+    let cells = grid.occupancy_bytes();
+    Ok(fg::map_view(t_ns, (o.x, o.y), grid.resolution(), grid.width() as u32, &cells)?)
 }
 
 /// Records the link into an MCAP capture; timestamps are simulated time since
@@ -102,64 +132,17 @@ impl Recorder {
     /// Records the map as a Foxglove grid (`/sim/map`, frame `map`: 0 free,
     /// 100 occupied, 50 unknown per cell), at the start of the recording.
     pub fn map(&mut self, grid: &OccupancyGrid) -> anyhow::Result<()> {
-        let (w, h) = (grid.width(), grid.height());
-        let mut cells = Vec::with_capacity(w * h);
-        for j in 0..h as i64 {
-            for i in 0..w as i64 {
-                cells.push(match grid.cell(i, j) {
-                    Some(Cell::Occupied) => 100,
-                    Some(Cell::Unknown) => 50,
-                    _ => 0,
-                });
-            }
-        }
-        let o = grid.origin();
-        let g = fg::Grid::of_bytes(self.epoch_ns, "map", (o.x, o.y), grid.resolution(), w as u32, "occupancy", &cells);
-        self.writer.foxglove("/sim/map", self.epoch_ns, &g)?;
+        let e = map_of(grid, self.epoch_ns)?;
+        self.writer.encoded(self.epoch_ns, &e)?;
         Ok(())
     }
 
     /// Records where the robot is and what its sensors read at simulated time
-    /// `sim_us`: `/sim/pose` (in `map`), `/tf` (`map` → `base_link`), `/sim/scan`
-    /// (the three beams in `base_link`, right to left; a faulty reading as 0),
-    /// and, in the dynamic scenario, `/sim/movers`.
-    pub fn robot(&mut self, sim_us: u64, pose: Pose, tof: &[Reading; 3], movers: &[Mover]) -> anyhow::Result<()> {
+    /// `sim_us` ([`fg::robot_view`]: pose, tf, the beams, the movers).
+    pub fn robot(&mut self, sim_us: u64, view: &BusSimPose) -> anyhow::Result<()> {
         let t = self.epoch_ns + sim_us * 1000;
-        let ts = fg::Time::from_ns(t);
-        let p = fg::Pose::planar(pose.x, pose.y, pose.theta);
-        self.writer.foxglove("/sim/pose", t, &fg::PoseInFrame { timestamp: ts, frame_id: "map".into(), pose: p })?;
-        let tf = fg::FrameTransform {
-            timestamp: ts,
-            parent_frame_id: "map".into(),
-            child_frame_id: "base_link".into(),
-            translation: p.position,
-            rotation: p.orientation,
-        };
-        self.writer.foxglove("/tf", t, &tf)?;
-        let m = |r: &Reading| r.as_ref().map_or(0.0, |mm| f64::from(*mm) / 1000.0);
-        let scan = fg::LaserScan {
-            timestamp: ts,
-            frame_id: "base_link".into(),
-            pose: fg::Pose::planar(0.0, 0.0, 0.0),
-            start_angle: BEAM_MOUNT_RAD[2],
-            end_angle: BEAM_MOUNT_RAD[1],
-            ranges: vec![m(&tof[2]), m(&tof[0]), m(&tof[1])],
-            intensities: Vec::new(),
-        };
-        self.writer.foxglove("/sim/scan", t, &scan)?;
-        if !movers.is_empty() {
-            let poses = movers
-                .iter()
-                .map(|mv| {
-                    let (at, v) = (mv.position(), mv.velocity());
-                    fg::Pose::planar(at.x, at.y, v.y.atan2(v.x))
-                })
-                .collect();
-            self.writer.foxglove(
-                "/sim/movers",
-                t,
-                &fg::PosesInFrame { timestamp: ts, frame_id: "map".into(), poses },
-            )?;
+        for e in robot_of(view, t)? {
+            self.writer.encoded(t, &e)?;
         }
         Ok(())
     }
@@ -168,8 +151,14 @@ impl Recorder {
     /// an episode) as a Foxglove log line on `/sim/events`.
     pub fn event(&mut self, sim_us: u64, level: fg::Level, message: String) -> anyhow::Result<()> {
         let t = self.epoch_ns + sim_us * 1000;
-        self.writer.foxglove("/sim/events", t, &fg::Log::new(t, level, "loadgen sim", message))?;
+        let e = fg::encode("/sim/events", &fg::Log::new(t, level, "loadgen sim", message))?;
+        self.writer.encoded(t, &e)?;
         Ok(())
+    }
+
+    /// The recording's time of simulated time `sim_us`, ns since the Unix epoch.
+    pub fn t_ns(&self, sim_us: u64) -> u64 {
+        self.epoch_ns + sim_us * 1000
     }
 
     /// Records bytes at simulated time `sim_us`, frame by frame.
@@ -244,6 +233,8 @@ pub struct McuLink {
     /// The services' advice topic, for what frames do not carry (the model's
     /// margin, the fallback's reason); absent on a foreign port.
     advice_bus: Option<(hybridnav_bus::Bus, Subscriber<topic::Advice>)>,
+    /// Where the simulated robot is published for the live view.
+    pose_pub: Option<Publisher<topic::SimPose>>,
 }
 
 impl McuLink {
@@ -273,6 +264,7 @@ impl McuLink {
             stats: LinkStats::default(),
             decisions: Decisions::default(),
             advice_bus: None,
+            pose_pub: None,
         }
     }
 
@@ -335,8 +327,17 @@ impl McuLink {
     pub fn follow_advice(&mut self, bus: &hybridnav_config::BusConfig) -> anyhow::Result<()> {
         let b = hybridnav_bus::Bus::open("loadgen-advice", bus).context("advice probe")?;
         let sub = b.subscriber().context("advice probe")?;
+        self.pose_pub = Some(b.publisher().context("sim pose publisher")?);
         self.advice_bus = Some((b, sub));
         Ok(())
+    }
+
+    /// Publishes the simulated robot for the live view (`hybridnav-viz`); a
+    /// sample nobody takes is dropped by the bus, counted there.
+    pub fn publish_pose(&mut self, p: &BusSimPose) {
+        if let Some(publ) = self.pose_pub.as_mut() {
+            let _ = publ.publish(p, 0);
+        }
     }
 
     /// The evaluator will correct advice `advice_id` (if rounds remain): a

@@ -173,6 +173,10 @@ struct SimArgs {
     /// Record the serial traffic to this MCAP capture.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Also run the live view while the services run (LLM and rules
+    /// methods): Foxglove connects to ws://HOST:PORT (default 127.0.0.1:8765).
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    viz: Option<String>,
     /// Write the JSON report here.
     #[arg(long)]
     report_json: Option<PathBuf>,
@@ -334,6 +338,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
         realtime: a.realtime,
         port: a.port.clone(),
         record: a.record.clone(),
+        viz: a.viz.clone(),
         q_table: a.q_table.clone(),
         dqn_blob: a.dqn_blob.clone(),
         service_config: service_config(a.config.as_deref())?,

@@ -12,7 +12,7 @@
 
 use crate::decisions::{DecisionRecord, SituationSummary};
 use crate::latency::{Latencies, LatencySummary};
-use crate::link::{LinkStats, McuLink, Recorder};
+use crate::link::{LinkStats, McuLink, Recorder, sim_pose};
 use crate::oracle::{self, OracleOptions};
 use anyhow::{Context, bail};
 use hybridnav_capture::Direction;
@@ -24,7 +24,6 @@ use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind, Readings};
 use hybridnav_harness::{Link, Pty, ServiceOptions, ServiceSet};
 use hybridnav_protocol::Situation;
 use hybridnav_sim::metrics::Estimate;
-use hybridnav_sim::movers::Mover;
 use hybridnav_sim::world::episode_seed;
 use hybridnav_sim::{
     EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
@@ -118,6 +117,9 @@ pub struct SimOptions {
     pub port: Option<String>,
     /// Capture file.
     pub record: Option<PathBuf>,
+    /// Run the live view (`hybridnav up --viz`) serving on this HOST:PORT,
+    /// with the map, while the services run.
+    pub viz: Option<String>,
     /// Q-table file (loaded if it exists, saved at the end).
     pub q_table: Option<PathBuf>,
     /// DQN weight blob (default: the firmware's).
@@ -158,6 +160,7 @@ impl SimOptions {
             realtime: false,
             port: None,
             record: None,
+            viz: None,
             q_table: None,
             dqn_blob: None,
             service_config,
@@ -290,18 +293,12 @@ fn ci(e: &Option<Estimate>) -> Option<(f64, f64)> {
     e.as_ref().and_then(|x| x.ci95)
 }
 
-/// What a recording shows of one simulated step besides the serial traffic:
-/// the robot's pose, beams and the movers at 10 Hz, and its events.
-fn view_step(
+/// What a recording shows of a step's events besides the serial traffic.
+fn record_events(
     r: &mut Recorder,
     now_us: u64,
-    step: usize,
-    (pose, readings, movers): (Pose, &Readings, &[Mover]),
     (trigger, applied, refused): (Option<(u32, Situation)>, Option<u32>, bool),
 ) -> anyhow::Result<()> {
-    if step.is_multiple_of(10) {
-        r.robot(now_us, pose, &readings.tof, movers)?;
-    }
     if let Some((id, s)) = trigger {
         r.event(now_us, Level::Info, format!("trigger {id}: {}", s.name()))?;
     }
@@ -367,7 +364,12 @@ fn start_services(o: &SimOptions) -> anyhow::Result<Services> {
         None => {
             let mut cfg = o.service_config.clone();
             cfg.llm.fallback_only |= o.method.rules_only();
-            let opts = ServiceOptions::new(cfg, &o.work_dir, "loadgen");
+            let mut opts = ServiceOptions::new(cfg, &o.work_dir, "loadgen");
+            if let Some(bind) = &o.viz {
+                let map = std::fs::canonicalize(&o.map).unwrap_or_else(|_| o.map.clone());
+                opts.up_args = vec!["--viz".into(), "--viz-bind".into(), bind.clone()];
+                opts.up_args.extend(["--viz-map".into(), map.display().to_string()]);
+            }
             let (set, pty) = ServiceSet::start_on_pty(&opts, Duration::from_secs(120), true)?;
             (Link::open(&pty)?, Some((set, pty)))
         }
@@ -528,6 +530,19 @@ impl Rig<'_> {
     }
 
     /// One episode; returns its outcome and the trajectory kept for plots.
+    /// The robot at 10 Hz: into the recording and onto the bus for the live view.
+    fn show_robot(&mut self, now_us: u64, pose: Pose, readings: &Readings) -> anyhow::Result<()> {
+        let t_ns = self.recorder.as_ref().map_or_else(hybridnav_capture::now_ns, |r| r.t_ns(now_us));
+        let view = sim_pose(t_ns, pose, &readings.tof, self.world.movers());
+        if let Some(s) = self.services.as_mut() {
+            s.link.publish_pose(&view);
+        }
+        if let Some(r) = self.recorder.as_mut() {
+            r.robot(now_us, &view)?;
+        }
+        Ok(())
+    }
+
     fn episode(&mut self, training: bool) -> anyhow::Result<Played> {
         let mut tracker = self.world.tracker();
         let mut path = Vec::new();
@@ -565,8 +580,11 @@ impl Rig<'_> {
             let res = self.world.step(motor, 0.01);
             let pose = self.world.pose();
             tracker.record(res.time_s, pose);
+            if step.is_multiple_of(10) {
+                self.show_robot(next_us, pose, &readings)?;
+            }
             if let Some(r) = self.recorder.as_mut() {
-                view_step(r, next_us, step, (pose, &readings, self.world.movers()), (trigger, applied, refused))?;
+                record_events(r, next_us, (trigger, applied, refused))?;
             }
             if let Some((_, s)) = trigger
                 && !training

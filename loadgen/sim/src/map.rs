@@ -615,6 +615,19 @@ impl OccupancyGrid {
         )
     }
 
+    /// One byte per cell, bottom row first, as a viewer's occupancy grid
+    /// holds it: 0 free, 100 occupied, 50 unknown.
+    pub fn occupancy_bytes(&self) -> Vec<u8> {
+        self.cells
+            .iter()
+            .map(|c| match c {
+                Cell::Free => 0,
+                Cell::Occupied => 100,
+                Cell::Unknown => 50,
+            })
+            .collect()
+    }
+
     /// Cell (i, j), or `None` outside the grid.
     pub fn cell(&self, i: i64, j: i64) -> Option<Cell> {
         if i < 0 || j < 0 {

@@ -13,6 +13,12 @@
 //! before its first heartbeat counts as missing. SIGINT/SIGTERM stop all children: SIGTERM first, SIGKILL after
 //! `stop_timeout_ms`.
 //!
+//! `hybridnav up --viz [--viz-bind HOST:PORT]` also runs the live view,
+//! `hybridnav-viz` (the bus over Foxglove's WebSocket protocol, default
+//! 127.0.0.1:8765), supervised the same way; `hybridnav viz [--bind
+//! HOST:PORT]` runs it alone. `status` lists it when it beats, and does not
+//! grade on it.
+//!
 //! `hybridnav status [--config FILE] [--json]` listens to the `heartbeat` topic
 //! and prints each service's health, its named counters and the MCU's last
 //! Hello/Heartbeat (text, or one JSON object). Exit status: 0 healthy, 1 down
@@ -60,6 +66,26 @@ enum Cmd {
         /// Serial device for serial-ingress, overriding `serial.port`.
         #[arg(long)]
         port: Option<String>,
+        /// Also run the live view (`hybridnav-viz`, Foxglove's WebSocket
+        /// protocol), supervised like the services.
+        #[arg(long)]
+        viz: bool,
+        /// Where the live view serves, HOST:PORT.
+        #[arg(long, default_value = VIZ_BIND)]
+        viz_bind: String,
+        /// A map (YAML) for the live view to serve (a simulation's).
+        #[arg(long)]
+        viz_map: Option<PathBuf>,
+    },
+    /// Run the live view alone (`hybridnav-viz` from this binary's folder):
+    /// the bus over Foxglove's WebSocket protocol.
+    Viz {
+        /// Where to serve, HOST:PORT (0.0.0.0:8765 to let another machine connect).
+        #[arg(long, default_value = VIZ_BIND)]
+        bind: String,
+        /// A map (YAML) to serve as `/sim/map`.
+        #[arg(long)]
+        map: Option<PathBuf>,
     },
     /// Print each service's health from its heartbeats on the bus.
     Status {
@@ -85,6 +111,10 @@ enum ConfigCmd {
         file: PathBuf,
     },
 }
+
+/// The live view's process, and where it serves by default (Foxglove's port).
+const VIZ: &str = "hybridnav-viz";
+const VIZ_BIND: &str = "127.0.0.1:8765";
 
 /// `hybridnav status` exit codes.
 const EXIT_DOWN: i32 = 1;
@@ -158,7 +188,13 @@ fn spawn(dir: &Path, m: &mut Managed) {
     }
 }
 
-fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Result<()> {
+/// The live view's arguments under `hybridnav up --viz`: where it serves and the map.
+struct VizArgs {
+    bind: String,
+    map: Option<PathBuf>,
+}
+
+fn up(cfg: &Config, config: Option<&Path>, port: Option<String>, viz: Option<VizArgs>) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let dir = bin_dir(cfg)?;
     let bus = Bus::open("hybridnav", &cfg.bus).context("cannot join the bus")?;
@@ -171,6 +207,7 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
     let stable = Duration::from_millis(cfg.supervisor.stable_after_ms);
     let mut set: Vec<Managed> = SERVICES
         .iter()
+        .chain(viz.is_some().then_some(&VIZ))
         .map(|name| {
             let mut args = Vec::new();
             if let Some(c) = config {
@@ -180,6 +217,14 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>) -> anyhow::Resu
                 && let Some(p) = &port
             {
                 args.extend(["--port".to_string(), p.clone()]);
+            }
+            if *name == VIZ
+                && let Some(b) = &viz
+            {
+                args.extend(["--bind".to_string(), b.bind.clone()]);
+                if let Some(m) = &b.map {
+                    args.extend(["--map".to_string(), m.display().to_string()]);
+                }
             }
             Managed {
                 name,
@@ -327,7 +372,7 @@ fn status_json(cfg: &Config, seen: &Seen, code: i32) -> serde_json::Value {
     let services: serde_json::Map<String, serde_json::Value> = SERVICES
         .iter()
         .copied()
-        .chain(["hybridnav"])
+        .chain(["hybridnav", VIZ])
         .filter_map(|n| {
             let h = seen.services.get(n)?;
             let counters: serde_json::Map<String, serde_json::Value> =
@@ -365,7 +410,7 @@ fn status_json(cfg: &Config, seen: &Seen, code: i32) -> serde_json::Value {
 fn status_text(cfg: &Config, seen: &Seen) {
     println!("namespace {}", cfg.bus.namespace);
     println!("{:<20} {:<9} {:>8} {:>10}  counters", "service", "state", "pid", "uptime_s");
-    for name in SERVICES.iter().copied().chain(["hybridnav"]) {
+    for name in SERVICES.iter().copied().chain(["hybridnav", VIZ]) {
         match seen.services.get(name) {
             Some(h) => {
                 let c: Vec<String> = h.counters().iter().map(|c| format!("{}={}", c.name(), c.value)).collect();
@@ -378,7 +423,7 @@ fn status_text(cfg: &Config, seen: &Seen) {
                     c.join(" ")
                 );
             }
-            None if name == "hybridnav" => {}
+            None if name == "hybridnav" || name == VIZ => {}
             None => println!("{name:<20} {:<9}", "missing"),
         }
     }
@@ -416,9 +461,23 @@ fn main() -> anyhow::Result<()> {
     let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "hybridnav");
     match cli.command {
-        Cmd::Up { port } => {
+        Cmd::Up { port, viz, viz_bind, viz_map } => {
             info!(config = %source, "configuration");
-            up(&cfg, cli.config.as_deref(), port)
+            up(&cfg, cli.config.as_deref(), port, viz.then_some(VizArgs { bind: viz_bind, map: viz_map }))
+        }
+        Cmd::Viz { bind, map } => {
+            use std::os::unix::process::CommandExt;
+            let exe = bin_dir(&cfg)?.join(VIZ);
+            let mut cmd = Command::new(&exe);
+            if let Some(c) = &cli.config {
+                cmd.arg("--config").arg(c);
+            }
+            cmd.args(["--bind", &bind]);
+            if let Some(m) = &map {
+                cmd.arg("--map").arg(m);
+            }
+            let e = cmd.exec();
+            Err(anyhow::Error::new(e).context(format!("cannot run {}", exe.display())))
         }
         Cmd::Status { wait_ms, json } => {
             let seen = listen(&cfg, Duration::from_millis(wait_ms))?;

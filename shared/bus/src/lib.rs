@@ -156,6 +156,8 @@ pub mod topic {
         Heartbeat => BusHeartbeat, "heartbeat", 64, 8;
         /// LLM dependence.
         Dependence => BusDependence, "dependence", 16, 1;
+        /// The simulated robot's pose, readings and movers (the live view).
+        SimPose => BusSimPose, "sim_pose", 64, 1;
     }
 }
 

@@ -735,6 +735,47 @@ impl BusMcuStatus {
     }
 }
 
+impl TryFrom<&BusMcuStatus> for proto::Message {
+    type Error = PayloadError;
+
+    /// The Hello or Heartbeat the status came from.
+    fn try_from(s: &BusMcuStatus) -> Result<Self, PayloadError> {
+        let firmware = proto::FirmwareVersion { major: s.firmware[0], minor: s.firmware[1], patch: s.firmware[2] };
+        match s.kind {
+            0 => Ok(proto::Message::Hello(proto::Hello {
+                firmware,
+                boot_id: s.boot_id,
+                policy: policy(s.policy)?,
+                uptime_ms: s.uptime_ms,
+            })),
+            1 => {
+                let [
+                    rx_frames,
+                    rx_errors,
+                    advice_applied,
+                    advice_refused,
+                    advice_ignored,
+                    telemetry_skipped,
+                    sensor_faults,
+                    safe_stop_steps,
+                ] = s.counters;
+                let counters = proto::McuCounters {
+                    rx_frames,
+                    rx_errors,
+                    advice_applied,
+                    advice_refused,
+                    advice_ignored,
+                    telemetry_skipped,
+                    sensor_faults,
+                    safe_stop_steps,
+                };
+                Ok(proto::Message::Heartbeat(proto::Heartbeat { firmware, uptime_ms: s.uptime_ms, counters }))
+            }
+            v => Err(PayloadError::BadEnum { field: "kind", value: v }),
+        }
+    }
+}
+
 /// Longest prompt request slice (prompt text + grammar), bytes. The prompts of
 /// `hybridnav-advice` with three retrieved examples stay under 2 KiB.
 pub const MAX_PROMPT_BYTES: usize = 8192;
@@ -884,4 +925,46 @@ pub struct BusDependence {
     pub effectiveness: f32,
     /// The window, s.
     pub window_s: f32,
+}
+
+/// Most moving obstacles a [`BusSimPose`] carries.
+pub const MAX_SIM_MOVERS: usize = 8;
+
+/// The simulated robot, for the live view (published by `loadgen sim` at
+/// 10 Hz while it runs the services; nothing on a real robot publishes it).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("hybridnav::SimPose/v1")]
+pub struct BusSimPose {
+    /// Simulated time of the pose, ns since the Unix epoch (as the captures
+    /// write it).
+    pub t_ns: u64,
+    /// Position, m, and heading, rad, in the map.
+    pub pose: [f64; 3],
+    /// The three readings as the sensors gave them, mm (front, front-left,
+    /// front-right; 0 for a faulty one).
+    pub ranges_mm: [u16; 3],
+    /// Moving obstacles in use.
+    pub n_movers: u8,
+    /// Padding.
+    pub _pad: [u8; 1],
+    /// Angle of each side beam from the front one, rad.
+    pub side_rad: f32,
+    /// Moving obstacles: x, y (m) and heading of travel (rad).
+    pub movers: [[f32; 3]; MAX_SIM_MOVERS],
+}
+
+impl BusSimPose {
+    /// The readings in metres (front, front-left, front-right).
+    pub fn ranges_m(&self) -> [f64; 3] {
+        self.ranges_mm.map(|mm| f64::from(mm) / 1000.0)
+    }
+
+    /// The moving obstacles in use: x, y, heading of travel.
+    pub fn movers(&self) -> Vec<(f64, f64, f64)> {
+        self.movers[..usize::from(self.n_movers).min(MAX_SIM_MOVERS)]
+            .iter()
+            .map(|m| (f64::from(m[0]), f64::from(m[1]), f64::from(m[2])))
+            .collect()
+    }
 }

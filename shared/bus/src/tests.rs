@@ -158,3 +158,26 @@ fn the_deployed_iceoryx2_config_loads() {
     let c = iceoryx2::config::Config::from_file(&fp).unwrap();
     assert_eq!(c.global.prefix.as_bytes(), b"hybridnav_");
 }
+
+#[test]
+fn mcu_status_converts_back_to_the_hello_or_heartbeat_it_came_from() {
+    let firmware = proto::FIRMWARE_VERSION;
+    let hello = proto::Hello { firmware, boot_id: 7, policy: Policy::Dqn, uptime_ms: 12 };
+    let back = proto::Message::try_from(&BusMcuStatus::hello(&hello)).unwrap();
+    assert_eq!(back, proto::Message::Hello(hello));
+    let counters = proto::McuCounters {
+        rx_frames: 1,
+        rx_errors: 2,
+        advice_applied: 3,
+        advice_refused: 4,
+        advice_ignored: 5,
+        telemetry_skipped: 6,
+        sensor_faults: 7,
+        safe_stop_steps: 8,
+    };
+    let hb = proto::Heartbeat { firmware, uptime_ms: 99, counters };
+    let back = proto::Message::try_from(&BusMcuStatus::heartbeat(&hb)).unwrap();
+    assert_eq!(back, proto::Message::Heartbeat(hb));
+    let bad = BusMcuStatus { kind: 9, ..BusMcuStatus::default() };
+    assert!(proto::Message::try_from(&bad).is_err());
+}

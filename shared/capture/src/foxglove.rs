@@ -280,3 +280,91 @@ impl Log {
 impl FoxgloveType for Log {
     const NAME: &'static str = "foxglove.Log";
 }
+
+/// A message of a well-known type, encoded for a topic: what a capture and
+/// the live view both write.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    /// The topic, e.g. `/sim/pose`.
+    pub topic: &'static str,
+    /// The schema name, e.g. `foxglove.PoseInFrame`.
+    pub schema_name: &'static str,
+    /// Its JSON Schema (generated when a channel is first opened).
+    pub schema: fn() -> Vec<u8>,
+    /// The message, JSON.
+    pub json: Vec<u8>,
+}
+
+fn schema_of<T: FoxgloveType>() -> Vec<u8> {
+    serde_json::to_vec(&schemars::schema_for!(T)).unwrap_or_default()
+}
+
+/// Encodes `msg` for `topic`.
+pub fn encode<T: FoxgloveType>(topic: &'static str, msg: &T) -> Result<Encoded, serde_json::Error> {
+    Ok(Encoded { topic, schema_name: T::NAME, schema: schema_of::<T>, json: serde_json::to_vec(msg)? })
+}
+
+/// The frame the map and the robot's pose are in.
+pub const MAP_FRAME: &str = "map";
+/// The robot's own frame (the beams are in it).
+pub const ROBOT_FRAME: &str = "base_link";
+
+/// The simulated robot at one instant as the 3D panel shows it: `/sim/pose`
+/// (in `map`), `/tf` (`map` → `base_link`), `/sim/scan` (the three beams in
+/// `base_link`, right to left) and, when there are any, `/sim/movers`.
+///
+/// `pose` is (x, y, heading); `ranges_m` the readings in the firmware's order
+/// (front, front-left, front-right; 0 for a faulty one), the side beams
+/// `side_rad` either side of the front; `movers` (x, y, heading of travel).
+pub fn robot_view(
+    t_ns: u64,
+    pose: (f64, f64, f64),
+    ranges_m: [f64; 3],
+    side_rad: f64,
+    movers: &[(f64, f64, f64)],
+) -> Result<Vec<Encoded>, serde_json::Error> {
+    let ts = Time::from_ns(t_ns);
+    let p = Pose::planar(pose.0, pose.1, pose.2);
+    let mut out = vec![
+        encode("/sim/pose", &PoseInFrame { timestamp: ts, frame_id: MAP_FRAME.into(), pose: p })?,
+        encode(
+            "/tf",
+            &FrameTransform {
+                timestamp: ts,
+                parent_frame_id: MAP_FRAME.into(),
+                child_frame_id: ROBOT_FRAME.into(),
+                translation: p.position,
+                rotation: p.orientation,
+            },
+        )?,
+        encode(
+            "/sim/scan",
+            &LaserScan {
+                timestamp: ts,
+                frame_id: ROBOT_FRAME.into(),
+                pose: Pose::planar(0.0, 0.0, 0.0),
+                start_angle: -side_rad,
+                end_angle: side_rad,
+                ranges: vec![ranges_m[2], ranges_m[0], ranges_m[1]],
+                intensities: Vec::new(),
+            },
+        )?,
+    ];
+    if !movers.is_empty() {
+        let poses = movers.iter().map(|(x, y, h)| Pose::planar(*x, *y, *h)).collect();
+        out.push(encode("/sim/movers", &PosesInFrame { timestamp: ts, frame_id: MAP_FRAME.into(), poses })?);
+    }
+    Ok(out)
+}
+
+/// The map as `/sim/map` (a [`Grid`] in `map`): one byte per cell, rows from
+/// the lowest, field `occupancy`.
+pub fn map_view(
+    t_ns: u64,
+    corner: (f64, f64),
+    cell_m: f64,
+    columns: u32,
+    cells: &[u8],
+) -> Result<Encoded, serde_json::Error> {
+    encode("/sim/map", &Grid::of_bytes(t_ns, MAP_FRAME, corner, cell_m, columns, "occupancy", cells))
+}

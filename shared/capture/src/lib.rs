@@ -93,6 +93,35 @@ fn decoded_schema(kind: &str) -> (String, schemars::Schema) {
     (format!("hybridnav.{name}"), schema)
 }
 
+/// A decoded topic as a capture (and the live view) carries it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DecodedChannel {
+    /// The topic, e.g. `/mcu/telemetry`.
+    pub topic: &'static str,
+    /// The schema name, e.g. `hybridnav.Telemetry`.
+    pub schema_name: String,
+    /// The JSON Schema of its messages.
+    pub schema: Vec<u8>,
+}
+
+/// Every decoded topic, in [`DECODED_TOPICS`] order, with its schema.
+pub fn decoded_channels() -> Result<Vec<DecodedChannel>, CaptureError> {
+    DECODED_TOPICS
+        .iter()
+        .map(|(kind, topic)| {
+            let (schema_name, schema) = decoded_schema(kind);
+            let schema = serde_json::to_vec(&schema).map_err(CaptureError::Json)?;
+            Ok(DecodedChannel { topic, schema_name, schema })
+        })
+        .collect()
+}
+
+/// A decoded message as its topic carries it: the topic and the message's
+/// own fields as JSON (not wrapped in its kind).
+pub fn decoded_message(m: &Message) -> Result<(&'static str, Vec<u8>), CaptureError> {
+    Ok((decoded_topic(m), decoded_json(m).map_err(CaptureError::Json)?))
+}
+
 /// The body of a decoded message as its topic carries it: the message's own
 /// fields (not wrapped in its kind).
 fn decoded_json(m: &Message) -> Result<Vec<u8>, serde_json::Error> {
@@ -183,15 +212,9 @@ impl Channels {
             .into_iter()
             .map(|t| ChannelSpec { topic: t.into(), encoding: RAW_ENCODING, schema: None, meta: meta.clone() })
             .collect();
-        for (kind, topic) in DECODED_TOPICS {
-            let (name, schema) = decoded_schema(kind);
-            let data = serde_json::to_vec(&schema).map_err(CaptureError::Json)?;
-            specs.push(ChannelSpec {
-                topic: topic.into(),
-                encoding: "json",
-                schema: Some((name, data)),
-                meta: BTreeMap::new(),
-            });
+        for c in decoded_channels()? {
+            let schema = Some((c.schema_name, c.schema));
+            specs.push(ChannelSpec { topic: c.topic.into(), encoding: "json", schema, meta: BTreeMap::new() });
         }
         Ok(specs)
     }
@@ -282,29 +305,27 @@ impl CaptureWriter {
     /// Records a decoded message as JSON on its kind's topic (the direction
     /// is the kind's own: advice goes Pi → MCU, the rest MCU → Pi).
     pub fn decoded(&mut self, _d: Direction, t_ns: u64, msg: &Message) -> Result<(), CaptureError> {
-        let json = decoded_json(msg).map_err(CaptureError::Json)?;
-        let channel = self.channels.of(decoded_topic(msg)).unwrap_or(self.channels.ids[2]);
+        let (topic, json) = decoded_message(msg)?;
+        let channel = self.channels.of(topic).unwrap_or(self.channels.ids[2]);
         self.put(channel, t_ns, &json)
     }
 
-    /// Records a Foxglove well-known message on `topic` (registered with its
+    /// Records a Foxglove well-known message (its channel registered with its
     /// schema on first use; see [`foxglove`]).
-    pub fn foxglove<T: foxglove::FoxgloveType>(&mut self, topic: &str, t_ns: u64, msg: &T) -> Result<(), CaptureError> {
-        let channel = match self.channels.of(topic) {
+    pub fn encoded(&mut self, t_ns: u64, e: &foxglove::Encoded) -> Result<(), CaptureError> {
+        let channel = match self.channels.of(e.topic) {
             Some(id) => id,
             None => {
-                let schema = serde_json::to_vec(&schemars::schema_for!(T)).map_err(CaptureError::Json)?;
                 let spec = ChannelSpec {
-                    topic: topic.into(),
+                    topic: e.topic.into(),
                     encoding: "json",
-                    schema: Some((T::NAME.into(), schema)),
+                    schema: Some((e.schema_name.into(), (e.schema)())),
                     meta: BTreeMap::new(),
                 };
                 self.channels.add(&mut self.writer, spec)?
             }
         };
-        let json = serde_json::to_vec(msg).map_err(CaptureError::Json)?;
-        self.put(channel, t_ns, &json)
+        self.put(channel, t_ns, &e.json)
     }
 
     /// Attaches a file (e.g. the map the run drove on) under `name`.
