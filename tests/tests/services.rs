@@ -249,7 +249,7 @@ fn a_bad_config_stops_every_service_at_start_naming_the_key() {
     std::fs::write(&unknown, "[serial]\nbaudrate = 9600\n").unwrap();
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[llm]\nthreads = 0\n").unwrap();
-    for bin in ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator", "hybridnav"] {
+    for bin in ["serial-ingress", "prompt-builder", "llm-worker", "feedback-evaluator", "hybridnav", "hybridnav-viz"] {
         for (file, key) in [(&unknown, "baudrate"), (&bad, "llm.threads")] {
             let mut cmd = std::process::Command::new(hybridnav_harness::default_bin_dir().join(bin));
             cmd.arg("--config").arg(file);

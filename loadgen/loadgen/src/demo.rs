@@ -62,14 +62,10 @@ fn f(v: Option<f64>, pct: bool) -> String {
 pub fn print_summary(reports: &[&SimReport]) {
     let cols: Vec<String> =
         reports.iter().map(|r| format!("{} ({:?})", r.method.name(), r.scenario).to_lowercase()).collect();
-    let row = |name: &str, vals: Vec<String>| {
-        let mut line = format!("{name:<26}");
-        for v in vals {
-            line.push_str(&format!(" {v:>20}"));
-        }
-        println!("{line}");
+    let mut t = crate::table(std::iter::once(String::new()).chain(cols));
+    let mut row = |name: &str, vals: Vec<String>| {
+        t.add_row(std::iter::once(name.to_string()).chain(vals));
     };
-    row("", cols);
     row("episodes", reports.iter().map(|r| r.episodes.to_string()).collect());
     row("success", reports.iter().map(|r| f(r.success_rate, true)).collect());
     row("collisions", reports.iter().map(|r| f(r.collision_rate, true)).collect());
@@ -100,6 +96,7 @@ pub fn print_summary(reports: &[&SimReport]) {
         "sim speed (x real time)",
         reports.iter().map(|r| format!("{:.0}", r.timing.get("speedup").copied().unwrap_or(0.0))).collect(),
     );
+    println!("{t}");
 }
 
 /// Runs the demo.

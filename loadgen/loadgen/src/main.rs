@@ -430,47 +430,53 @@ fn cmd_replay(a: ReplayArgs) -> anyhow::Result<bool> {
     Ok(r.ok)
 }
 
+/// A summary table as loadgen prints them: Markdown pipes (pasteable into
+/// docs), the first column left-aligned, the others right-aligned.
+pub fn table<S: Into<comfy_table::Cell>>(header: impl IntoIterator<Item = S>) -> comfy_table::Table {
+    let mut t = comfy_table::Table::new();
+    t.load_preset(comfy_table::presets::ASCII_MARKDOWN).set_header(header);
+    for c in t.column_iter_mut().skip(1) {
+        c.set_cell_alignment(comfy_table::CellAlignment::Right);
+    }
+    t
+}
+
 fn cmd_soak(a: soak::SoakArgs) -> anyhow::Result<bool> {
     let r = soak::run(&a)?;
     let json = a.out.join("soak.json");
     write_json(&json, &r)?;
     println!("soak: {:.0} s over {} captures, {} samples", r.seconds, r.captures.len(), r.samples.len());
-    println!(
-        "{:>7} {:>6} {:>9} {:>8} {:>9} {:>9} {:>10} {:>8}",
-        "t_s", "loops", "frames", "triggers", "p50_ms", "p99_ms", "store_kb", "restarts"
-    );
+    let mut t = table(["t_s", "loops", "frames", "triggers", "p50_ms", "p99_ms", "store_kb", "restarts"]);
     for s in &r.samples {
         let l = &s.trigger_to_advice;
-        println!(
-            "{:>7.0} {:>6} {:>9} {:>8} {:>9.1} {:>9.1} {:>10} {:>8}",
-            s.t_s,
-            s.loops,
-            s.frames_sent,
-            s.triggers,
-            l.p50 as f64 / 1000.0,
-            l.p99 as f64 / 1000.0,
-            s.store_bytes / 1024,
-            s.restarts
-        );
+        t.add_row([
+            format!("{:.0}", s.t_s),
+            s.loops.to_string(),
+            s.frames_sent.to_string(),
+            s.triggers.to_string(),
+            format!("{:.1}", l.p50 as f64 / 1000.0),
+            format!("{:.1}", l.p99 as f64 / 1000.0),
+            (s.store_bytes / 1024).to_string(),
+            s.restarts.to_string(),
+        ]);
     }
+    println!("{t}");
     if let (Some(first), Some(last)) = (r.samples.first(), r.samples.last()) {
-        println!(
-            "{:<20} {:>12} {:>12} {:>6} {:>6} {:>6} {:>8}",
-            "process", "rss_start_kb", "rss_end_kb", "fds0", "fds1", "drops", "bounded"
-        );
+        let mut t = table(["process", "rss_start_kb", "rss_end_kb", "fds0", "fds1", "drops", "bounded"]);
         for (name, e) in &last.processes {
             let s = first.processes.get(name);
             let fd = |x: Option<u64>| x.map_or("?".into(), |v| v.to_string());
-            println!(
-                "{name:<20} {:>12} {:>12} {:>6} {:>6} {:>6} {:>8}",
-                s.map_or(0, |s| s.rss_kb),
-                e.rss_kb,
+            t.add_row([
+                name.clone(),
+                s.map_or(0, |s| s.rss_kb).to_string(),
+                e.rss_kb.to_string(),
                 fd(s.and_then(|s| s.fds)),
                 fd(e.fds),
-                e.drops,
-                r.growth.get(name).is_some_and(|g| g.bounded)
-            );
+                e.drops.to_string(),
+                r.growth.get(name).is_some_and(|g| g.bounded).to_string(),
+            ]);
         }
+        println!("{t}");
     }
     let t = &r.trigger_to_advice;
     println!(

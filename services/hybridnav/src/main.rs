@@ -409,24 +409,32 @@ fn status_json(cfg: &Config, seen: &Seen, code: i32) -> serde_json::Value {
 
 fn status_text(cfg: &Config, seen: &Seen) {
     println!("namespace {}", cfg.bus.namespace);
-    println!("{:<20} {:<9} {:>8} {:>10}  counters", "service", "state", "pid", "uptime_s");
+    let mut t = comfy_table::Table::new();
+    t.load_preset(comfy_table::presets::NOTHING).set_header(["service", "state", "pid", "uptime_s", "counters"]);
+    for c in [2, 3] {
+        if let Some(col) = t.column_mut(c) {
+            col.set_cell_alignment(comfy_table::CellAlignment::Right);
+        }
+    }
     for name in SERVICES.iter().copied().chain(["hybridnav", VIZ]) {
         match seen.services.get(name) {
             Some(h) => {
                 let c: Vec<String> = h.counters().iter().map(|c| format!("{}={}", c.name(), c.value)).collect();
-                println!(
-                    "{:<20} {:<9} {:>8} {:>10.1}  {}",
-                    name,
-                    state_name(h.state),
-                    h.pid,
-                    h.uptime_ms as f64 / 1000.0,
-                    c.join(" ")
-                );
+                t.add_row([
+                    name.to_string(),
+                    state_name(h.state).to_string(),
+                    h.pid.to_string(),
+                    format!("{:.1}", h.uptime_ms as f64 / 1000.0),
+                    c.join(" "),
+                ]);
             }
             None if name == "hybridnav" || name == VIZ => {}
-            None => println!("{name:<20} {:<9}", "missing"),
+            None => {
+                t.add_row([name, "missing"]);
+            }
         }
     }
+    println!("{t}");
     match seen.mcu {
         Some(m) => {
             let c: Vec<String> = MCU_COUNTERS.iter().zip(m.counters).map(|(k, v)| format!("{k}={v}")).collect();
