@@ -16,7 +16,7 @@
 # package's contents (scripts/check-deb.sh).
 #
 # Output: target/pi/aarch64-unknown-linux-gnu/release/{serial-ingress,
-# prompt-builder,llm-worker,feedback-evaluator,hybridnav,loadgen},
+# prompt-builder,llm-worker,feedback-evaluator,hybridnav,hybridnav-viz,loadgen},
 # the board ELF (firmware/scripts/build-board.sh, packaged for hybridnav-flash)
 # and target/pi/debian/hybridnav_<version>_arm64.deb.
 # Environment: CARGO_BUILD_JOBS (default 2).
@@ -34,7 +34,7 @@ export "CC_$t=aarch64-linux-gnu-gcc" "CXX_$t=aarch64-linux-gnu-g++" "AR_$t=aarch
 export "CMAKE_TOOLCHAIN_FILE_$t=$root/deploy/pi-toolchain.cmake"
 export "BINDGEN_EXTRA_CLANG_ARGS_$t=--sysroot=/usr/aarch64-linux-gnu"
 unset RUSTFLAGS CARGO_BUILD_TARGET
-bins=(serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav loadgen)
+bins=(serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav hybridnav-viz loadgen)
 /usr/bin/cargo build --release --target "$target" -Zbuild-std=std,panic_abort "${bins[@]/#/--package=}"
 (cd "$CARGO_TARGET_DIR/$target/release" && ls -l "${bins[@]}")
 # The board firmware of the same commit goes into the package too

@@ -13,7 +13,7 @@ arch=$(dpkg-deb --field "$deb" Architecture)
 for p in \
     ./opt/hybridnav/bin/serial-ingress ./opt/hybridnav/bin/prompt-builder \
     ./opt/hybridnav/bin/llm-worker ./opt/hybridnav/bin/feedback-evaluator \
-    ./opt/hybridnav/bin/hybridnav ./opt/hybridnav/bin/loadgen ./opt/hybridnav/bin/hybridnav-fetch-model \
+    ./opt/hybridnav/bin/hybridnav ./opt/hybridnav/bin/hybridnav-viz ./opt/hybridnav/bin/loadgen ./opt/hybridnav/bin/hybridnav-fetch-model \
     ./opt/hybridnav/bin/hybridnav-flash ./opt/hybridnav/firmware/hybridnav-board-wb55.elf \
     ./lib/udev/rules.d/69-hybridnav-stlink.rules \
     ./etc/hybridnav/hybridnav.toml ./etc/hybridnav/iceoryx2.toml \
@@ -40,7 +40,7 @@ elf() {
     hdr=$(od -An -tx1 -N20 "$1" | tr -d ' \n')
     [ "${hdr:0:14}" = "7f454c46${2}01" ] && [ "${hdr:36:4}" = "$3" ] || fail "$4 ($hdr)"
 }
-for b in serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav loadgen; do
+for b in serial-ingress prompt-builder llm-worker feedback-evaluator hybridnav hybridnav-viz loadgen; do
     elf "$fs/opt/hybridnav/bin/$b" 0201 b700 "$b is not an AArch64 ELF"   # e_machine 0xb7 = AArch64
 done
 elf "$fs/opt/hybridnav/firmware/hybridnav-board-wb55.elf" 0101 2800 "the board firmware is not a 32-bit ARM ELF"   # 0x28 = ARM

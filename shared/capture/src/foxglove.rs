@@ -296,7 +296,7 @@ pub struct Encoded {
 }
 
 fn schema_of<T: FoxgloveType>() -> Vec<u8> {
-    serde_json::to_vec(&schemars::schema_for!(T)).unwrap_or_default()
+    serde_json::to_vec(&crate::json_schema::<T>()).unwrap_or_default()
 }
 
 /// Encodes `msg` for `topic`.

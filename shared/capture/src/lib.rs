@@ -73,18 +73,28 @@ pub fn decoded_topic(m: &Message) -> &'static str {
     DECODED_TOPICS.iter().find(|(k, _)| *k == m.kind()).map_or("/mcu/unknown", |(_, t)| t)
 }
 
+/// The JSON Schema of `T` as Foxglove reads it: draft 7, every subschema
+/// inlined (Foxglove resolves no `$ref`), so that each field's type is where
+/// the field is.
+pub fn json_schema<T: schemars::JsonSchema>() -> schemars::Schema {
+    schemars::generate::SchemaSettings::draft07()
+        .with(|s| s.inline_subschemas = true)
+        .into_generator()
+        .into_root_schema_for::<T>()
+}
+
 /// The JSON Schema of each decoded topic's messages: `(schema name, schema)`,
 /// generated from the protocol's types.
 fn decoded_schema(kind: &str) -> (String, schemars::Schema) {
     use hybridnav_protocol as p;
     let schema = match kind {
-        "hello" => schemars::schema_for!(p::Hello),
-        "heartbeat" => schemars::schema_for!(p::Heartbeat),
-        "telemetry" => schemars::schema_for!(p::Telemetry),
-        "trigger" => schemars::schema_for!(p::Trigger),
-        "outcome" => schemars::schema_for!(p::Outcome),
-        "horizon" => schemars::schema_for!(p::Horizon),
-        _ => schemars::schema_for!(p::Advice),
+        "hello" => json_schema::<p::Hello>(),
+        "heartbeat" => json_schema::<p::Heartbeat>(),
+        "telemetry" => json_schema::<p::Telemetry>(),
+        "trigger" => json_schema::<p::Trigger>(),
+        "outcome" => json_schema::<p::Outcome>(),
+        "horizon" => json_schema::<p::Horizon>(),
+        _ => json_schema::<p::Advice>(),
     };
     let mut name = kind.to_string();
     if let Some(c) = name.get_mut(0..1) {
@@ -600,6 +610,11 @@ mod tests {
             assert!(fields.iter().any(|x| x == f), "{f} not in {fields:?}");
         }
         assert!(schema_fields(&c.schemas["/pi/advice"].as_ref().unwrap().data).iter().any(|f| f == "actions"));
+        // Inlined: no reference for a viewer to resolve (Foxglove resolves none).
+        for (topic, s) in &c.schemas {
+            let text = s.as_ref().map(|s| String::from_utf8_lossy(&s.data).into_owned()).unwrap_or_default();
+            assert!(!text.contains("$ref"), "{topic}: {text}");
+        }
         // The message is the struct's own fields, which the schema names.
         let buf = std::fs::read(&path).unwrap();
         let m =
