@@ -342,7 +342,14 @@ fn micro(out: &mut Out, c: &mut Counter) {
         [("trained 9-16-16-4 (shipped)", DEFAULT_BLOB), ("hand-set 9-8-4", hybridnav_firmware::dqn::REACTIVE_BLOB)]
     {
         if let Ok(mlp) = hybridnav_firmware::Mlp::from_blob(blob) {
-            let x = black_box(dqn_inputs(mlp.widths()[0], [400, 300, 350], Some([420, 310, 350]), 2000, Some(0.3), Action::Left));
+            let x = black_box(dqn_inputs(
+                mlp.widths()[0],
+                [400, 300, 350],
+                Some([420, 310, 350]),
+                2000,
+                Some(0.3),
+                Action::Left,
+            ));
             let mut scratch = hybridnav_firmware::dqn::Scratch::default();
             let n = c.measure(|| {
                 black_box(black_box(&mlp).forward_in(&x, black_box(&mut scratch)));
