@@ -105,16 +105,18 @@ impl Recorder {
         Ok(Recorder { writer, epoch_ns: hybridnav_capture::now_ns() })
     }
 
-    /// Attaches the map the run drives on: its YAML and the files beside it
-    /// with the same stem (the image, the start/goal file).
+    /// Attaches the map the run drives on: its YAML, the image it names, and
+    /// the files beside the YAML with its stem (the start/goal file).
     pub fn attach_map(&mut self, yaml: &Path) -> anyhow::Result<()> {
-        let (Some(dir), Some(stem)) = (yaml.parent(), yaml.file_stem()) else { return Ok(()) };
-        let mut files: Vec<_> = std::fs::read_dir(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })
-            .with_context(|| format!("cannot list {}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.file_stem() == Some(stem))
-            .collect();
+        let dir = yaml.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let meta =
+            hybridnav_sim::map::MapMeta::load(yaml).with_context(|| format!("cannot read {}", yaml.display()))?;
+        let mut files =
+            vec![yaml.to_path_buf(), if meta.image.is_relative() { dir.join(&meta.image) } else { meta.image }];
+        let siblings = std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))?;
+        files.extend(siblings.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.file_stem() == yaml.file_stem()));
         files.sort();
+        files.dedup();
         for f in files {
             let media_type = match f.extension().and_then(|e| e.to_str()) {
                 Some("yaml") => "application/yaml",

@@ -529,9 +529,11 @@ impl Rig<'_> {
         Ok(())
     }
 
-    /// One episode; returns its outcome and the trajectory kept for plots.
     /// The robot at 10 Hz: into the recording and onto the bus for the live view.
     fn show_robot(&mut self, now_us: u64, pose: Pose, readings: &Readings) -> anyhow::Result<()> {
+        if self.recorder.is_none() && self.services.is_none() {
+            return Ok(());
+        }
         let t_ns = self.recorder.as_ref().map_or_else(hybridnav_capture::now_ns, |r| r.t_ns(now_us));
         let view = sim_pose(t_ns, pose, &readings.tof, self.world.movers());
         if let Some(s) = self.services.as_mut() {
@@ -543,6 +545,7 @@ impl Rig<'_> {
         Ok(())
     }
 
+    /// One episode; returns its outcome and the trajectory kept for plots.
     fn episode(&mut self, training: bool) -> anyhow::Result<Played> {
         let mut tracker = self.world.tracker();
         let mut path = Vec::new();
@@ -747,7 +750,7 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
     let services = if o.method.llm() { Some(start_services(o)?) } else { None };
     let mut meta =
         vec![("method", o.method.name().into()), ("seed", o.seed.to_string()), ("map", o.map.display().to_string())];
-    if o.method.llm() {
+    if o.method.llm() && !o.method.rules_only() {
         meta.push(("model", o.service_config.llm.model.clone()));
     }
     let mut recorder = o.record.as_ref().map(|p| Recorder::create(p, &meta)).transpose()?;
