@@ -142,7 +142,7 @@ impl Recorder {
     /// Records where the robot is and what its sensors read at simulated time
     /// `sim_us` ([`fg::robot_view`]: pose, tf, the beams, the movers).
     pub fn robot(&mut self, sim_us: u64, view: &BusSimPose) -> anyhow::Result<()> {
-        let t = self.epoch_ns + sim_us * 1000;
+        let t = self.t_ns(sim_us);
         for e in robot_of(view, t)? {
             self.writer.encoded(t, &e)?;
         }
@@ -152,7 +152,7 @@ impl Recorder {
     /// Records an event of the run (a trigger, an advice applied, the end of
     /// an episode) as a Foxglove log line on `/sim/events`.
     pub fn event(&mut self, sim_us: u64, level: fg::Level, message: String) -> anyhow::Result<()> {
-        let t = self.epoch_ns + sim_us * 1000;
+        let t = self.t_ns(sim_us);
         let e = fg::encode("/sim/events", &fg::Log::new(t, level, "loadgen sim", message))?;
         self.writer.encoded(t, &e)?;
         Ok(())
@@ -165,11 +165,11 @@ impl Recorder {
 
     /// Records bytes at simulated time `sim_us`, frame by frame.
     pub fn record(&mut self, d: Direction, sim_us: u64, bytes: &[u8]) -> anyhow::Result<()> {
-        let t = self.epoch_ns + sim_us * 1000;
+        let t = self.t_ns(sim_us);
         for f in frames(bytes) {
             self.writer.raw(d, t, f)?;
             if let Some(m) = decode(f) {
-                self.writer.decoded(d, t, &m)?;
+                self.writer.decoded(t, &m)?;
             }
         }
         Ok(())

@@ -152,9 +152,9 @@ impl Ingress {
         }
     }
 
-    fn record_decoded(&mut self, d: Direction, t_ns: u64, msg: &Message) {
+    fn record_decoded(&mut self, t_ns: u64, msg: &Message) {
         if let Some(rec) = self.recorder.as_mut()
-            && rec.decoded(d, t_ns, msg).is_err()
+            && rec.decoded(t_ns, msg).is_err()
         {
             self.counters.record_errors += 1;
         }
@@ -179,7 +179,7 @@ impl Ingress {
             }
         }
         for m in msgs {
-            self.record_decoded(Direction::McuToPi, t_ns, &m);
+            self.record_decoded(t_ns, &m);
             self.publish(m, t_ns);
         }
         let st = *self.decoder.stats();
@@ -308,7 +308,7 @@ async fn serve(
                             // The decoded channel too, as for the MCU's frames.
                             let mut d: Decoder = Decoder::new();
                             if let Some(Ok(m)) = d.feed(&frame).next() {
-                                ing.record_decoded(Direction::PiToMcu, t, &m);
+                                ing.record_decoded(t, &m);
                             }
                         }
                         Err(_) => ing.counters.advice_dropped += 1,

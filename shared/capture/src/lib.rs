@@ -312,9 +312,9 @@ impl CaptureWriter {
         self.put(self.channels.ids[d as usize], t_ns, bytes)
     }
 
-    /// Records a decoded message as JSON on its kind's topic (the direction
-    /// is the kind's own: advice goes Pi → MCU, the rest MCU → Pi).
-    pub fn decoded(&mut self, _d: Direction, t_ns: u64, msg: &Message) -> Result<(), CaptureError> {
+    /// Records a decoded message as JSON on its kind's topic (the topic says
+    /// the direction: advice goes Pi → MCU, the rest MCU → Pi).
+    pub fn decoded(&mut self, t_ns: u64, msg: &Message) -> Result<(), CaptureError> {
         let (topic, json) = decoded_message(msg)?;
         let channel = self.channels.of(topic).unwrap_or(self.channels.ids[2]);
         self.put(channel, t_ns, &json)
@@ -528,19 +528,19 @@ mod tests {
         }
     }
 
+    fn heartbeat() -> Message {
+        Message::Heartbeat(Heartbeat { firmware: FIRMWARE_VERSION, uptime_ms: 5, counters: McuCounters::default() })
+    }
+
     #[test]
     fn raw_records_round_trip_byte_exact_with_metadata() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.mcap");
-        let hb = Message::Heartbeat(Heartbeat {
-            firmware: FIRMWARE_VERSION,
-            uptime_ms: 5,
-            counters: McuCounters::default(),
-        });
+        let hb = heartbeat();
         let frame = encode_to_vec(&hb).unwrap();
         let mut w = CaptureWriter::create(&path, "test", &[("method", "q".into())]).unwrap();
         w.raw(Direction::McuToPi, 10, &frame).unwrap();
-        w.decoded(Direction::McuToPi, 10, &hb).unwrap();
+        w.decoded(10, &hb).unwrap();
         w.raw(Direction::McuToPi, 20, &[0xde, 0xad, 0x00]).unwrap();
         w.raw(Direction::PiToMcu, 30, &[1, 2, 0]).unwrap();
         w.finish().unwrap();
@@ -586,16 +586,12 @@ mod tests {
     fn decoded_messages_go_to_their_kinds_topic_with_a_schema_that_names_their_fields() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.mcap");
-        let hb = Message::Heartbeat(Heartbeat {
-            firmware: FIRMWARE_VERSION,
-            uptime_ms: 5,
-            counters: McuCounters::default(),
-        });
+        let hb = heartbeat();
         let advice = Message::Advice(hybridnav_protocol::Advice { advice_id: 4, ttl_ms: 500, ..Default::default() });
         let mut w = CaptureWriter::create(&path, "test", &[]).unwrap();
         for (i, m) in [&hb, &telemetry(), &advice].into_iter().enumerate() {
             w.raw(Direction::McuToPi, i as u64, &encode_to_vec(m).unwrap()).unwrap();
-            w.decoded(Direction::McuToPi, i as u64, m).unwrap();
+            w.decoded(i as u64, m).unwrap();
         }
         w.finish().unwrap();
         let c = read(&path).unwrap();
@@ -632,7 +628,7 @@ mod tests {
         w.attach("barn_1.yaml", "application/yaml", 0, b"resolution: 0.15\n".to_vec()).unwrap();
         for i in 0..200u64 {
             w.raw(Direction::McuToPi, 1000 + i, &encode_to_vec(&telemetry()).unwrap()).unwrap();
-            w.decoded(Direction::McuToPi, 1000 + i, &telemetry()).unwrap();
+            w.decoded(1000 + i, &telemetry()).unwrap();
         }
         w.finish().unwrap();
         let buf = std::fs::read(&path).unwrap();
