@@ -220,3 +220,48 @@ fn replay_and_sim_work_against_services_behind_an_existing_port() {
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sim).unwrap()).unwrap();
     assert!(r["advice_received"].as_u64().unwrap_or(0) > 0, "no advice through the port: {r}");
 }
+
+/// A damaged capture file — one record's length broken in the middle, the
+/// end cut off — replays around the damage: the records after the break are
+/// sent, the run passes, and the report names and counts the damage.
+#[test]
+fn a_damaged_capture_file_replays_every_intact_record() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let src = root().join("tests/captures/static-q-llm.mcap");
+    let whole = hybridnav_capture::read(&src).unwrap();
+    let mut file = std::fs::read(&src).unwrap();
+    // A record in the middle whose bytes occur once in the file: its message
+    // record starts before them (opcode, length; channel, sequence, two times).
+    let k = (whole.records.len() / 2..whole.records.len())
+        .find(|&k| {
+            let b = &whole.records[k].bytes;
+            b.len() > 8 && file.windows(b.len()).filter(|w| w == &b.as_slice()).count() == 1
+        })
+        .unwrap();
+    let b = &whole.records[k].bytes;
+    let at = file.windows(b.len()).position(|w| w == b.as_slice()).unwrap() - 9 - 22;
+    assert_eq!(file[at], 0x05, "a message record");
+    file[at + 1..at + 9].fill(0xff);
+    file.truncate(file.len() - 100);
+    let damaged = tmp.path().join("damaged.mcap");
+    std::fs::write(&damaged, &file).unwrap();
+    let report = tmp.path().join("r.json");
+    let (out, r) = replay(&[damaged.to_str().unwrap(), "--max"], &report);
+    assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    // The MCU's side is what a replay sends: one of its records is lost with
+    // the broken one (the region is the broken record and the two before it,
+    // whose ends cannot be confirmed: a raw record of each direction and a
+    // decoded one here); the cut takes the summary and footer only.
+    let mcu = whole.direction(hybridnav_capture::Direction::McuToPi).count();
+    assert_eq!(r["replay"]["records"], mcu - 1, "of {mcu}: {r}");
+    // Named at the region's start, the second record before the broken one.
+    let named: usize = r["replay"]["capture_damaged"]
+        .as_str()
+        .and_then(|d| d.strip_prefix("byte ")?.split(':').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{r}"));
+    assert!(named < at && named + 512 > at, "{named} for a break at {at}: {r}");
+    assert_eq!(r["replay"]["capture_damage"]["regions"], 1, "{r}");
+    assert_eq!(r["unanswered_triggers"], 0, "{r}");
+}

@@ -17,8 +17,11 @@
 //! * A broken budget, a frame that never reached the bus, a trigger without
 //!   advice, a provisional answer without its final one, fewer bad frames
 //!   counted than damaged, or a service restarted makes the run fail (exit
-//!   status 1). A damaged capture file (truncated, a corrupt record) is
-//!   replayed up to the damage, which `replay.capture_damaged` reports.
+//!   status 1). A damaged capture file (truncated, a flipped byte, a chunk
+//!   that fails its CRC) is replayed around the damage: every intact record,
+//!   before and after it; `replay.capture_damaged` names the first damage and
+//!   `replay.capture_damage` counts what it cost (regions, bytes skipped,
+//!   chunks and orphaned messages dropped).
 
 use crate::corrupt::{Corruption, Corruptor};
 use crate::latency::{Budget, BudgetResult, Latencies, LatencySummary, check};
@@ -462,6 +465,16 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let rate = if sent.seconds > 0.0 { ing.sent as f64 / sent.seconds } else { 0.0 };
     replay.insert("frame_rate_hz", rate.into());
     replay.insert("capture_damaged", cap.damaged.clone().map_or(serde_json::Value::Null, Into::into));
+    let d = &cap.damage;
+    replay.insert(
+        "capture_damage",
+        serde_json::json!({
+            "regions": d.regions,
+            "bytes_skipped": d.bytes_skipped,
+            "chunks_dropped": d.chunks_dropped,
+            "orphan_messages": d.orphan_messages,
+        }),
+    );
     if let Some(c) = &o.corrupt {
         replay.insert("corrupt", serde_json::to_value(c)?);
     }

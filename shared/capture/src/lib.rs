@@ -33,8 +33,16 @@
 //! with message indexes and a summary — what Foxglove seeks in. Older captures
 //! (decoded messages on `/decoded/mcu_to_pi` and `/decoded/pi_to_mcu`, no
 //! chunks) read the same: [`read`] needs only the raw channels.
+//!
+//! **Damage loses only what it touched.** [`read`] keeps every intact record
+//! before and after a damaged region (a flipped byte, a cut, a chunk that
+//! fails its CRC), resuming at the next record that checks out, and counts
+//! what it skipped ([`Damage`]).
 
 pub mod foxglove;
+mod reader;
+
+pub use reader::{Damage, read};
 
 use hybridnav_protocol::{Message, PROTOCOL_VERSION};
 use mcap::records::{MessageHeader, Metadata};
@@ -52,7 +60,7 @@ pub const RAW_ENCODING: &str = "hybridnav-frame";
 /// Uncompressed bytes per chunk of a finished capture: small, so that damage
 /// to a file (a truncation, a corrupt chunk) loses little — about 9 s of a
 /// simulated run's telemetry and its decoded JSON; the reader keeps every
-/// chunk before the damage.
+/// intact chunk, before and after the damage.
 pub const CHUNK_SIZE: u64 = 64 * 1024;
 /// The name of the metadata record that describes the run.
 pub const RUN_METADATA: &str = "run";
@@ -163,6 +171,14 @@ pub enum CaptureError {
     /// A message or schema could not be written as JSON.
     #[error("json: {0}")]
     Json(serde_json::Error),
+    /// Damaged so that no raw record could be read at all.
+    #[error("{path}: no readable record ({why})")]
+    Unreadable {
+        /// The file.
+        path: String,
+        /// The first damage.
+        why: String,
+    },
     /// Not a hybridnav capture (no raw channels).
     #[error("{0}: no hybridnav serial channels")]
     NotACapture(String),
@@ -415,9 +431,12 @@ pub struct Capture {
     pub records: Vec<Record>,
     /// Metadata of the raw channels.
     pub metadata: BTreeMap<String, String>,
-    /// Why reading stopped early: the file is damaged (truncated, a corrupt
-    /// record) after the records above, which are kept; `None` when whole.
+    /// The first damage met in the file (truncated, a corrupt record or
+    /// chunk), in words with its byte offset; `None` when whole. The records
+    /// above are every intact one, before and after it.
     pub damaged: Option<String>,
+    /// What the damage cost: regions skipped, bytes, chunks and messages dropped.
+    pub damage: Damage,
     /// Messages read per topic, every topic (raw and decoded).
     pub topics: BTreeMap<String, u64>,
     /// The schema of every topic that had a message (`None`: schemaless, as
@@ -441,51 +460,6 @@ impl Capture {
     pub fn direction(&self, d: Direction) -> impl Iterator<Item = &Record> {
         self.records.iter().filter(move |r| r.direction == d)
     }
-}
-
-/// Reads the raw records of a capture. A missing footer is tolerated (a
-/// recorder that crashed); so is damage further on — a truncated file, a
-/// corrupt record: reading stops there, keeps every record before it and says
-/// why in [`Capture::damaged`]. A file with no readable raw record at all is
-/// an error.
-pub fn read(path: &Path) -> Result<Capture, CaptureError> {
-    let name = path.display().to_string();
-    let buf = std::fs::read(path).map_err(|source| CaptureError::Io { path: name.clone(), source })?;
-    let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())?;
-    let mut cap = Capture::default();
-    let mut seen = false;
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) if seen => {
-                cap.damaged = Some(e.to_string());
-                break;
-            }
-            Err(e) => return Err(e.into()),
-        };
-        *cap.topics.entry(m.channel.topic.clone()).or_default() += 1;
-        cap.schemas.entry(m.channel.topic.clone()).or_insert_with(|| {
-            m.channel.schema.as_ref().map(|s| SchemaInfo {
-                name: s.name.clone(),
-                encoding: s.encoding.clone(),
-                data: s.data.to_vec(),
-            })
-        });
-        let direction = match m.channel.topic.as_str() {
-            TOPIC_MCU_TO_PI => Direction::McuToPi,
-            TOPIC_PI_TO_MCU => Direction::PiToMcu,
-            _ => continue,
-        };
-        if !seen {
-            cap.metadata = m.channel.metadata.clone();
-            seen = true;
-        }
-        cap.records.push(Record { direction, t_ns: m.log_time, bytes: m.data.into_owned() });
-    }
-    if !seen {
-        return Err(CaptureError::NotACapture(name));
-    }
-    Ok(cap)
 }
 
 /// Nanoseconds since the Unix epoch, now.
