@@ -204,7 +204,14 @@ fn kill_9_of_a_service_is_restarted_by_the_supervisor_and_the_next_trigger_is_an
 #[test]
 fn the_rag_store_keeps_an_outcome_across_kill_9_and_a_restart() {
     let _x = exclusive();
-    let mut rig = Rig::start(base_config(), "rag", false);
+    // Not a test of a busy store (a_locked_or_full_store_never_stops_advice
+    // is): under a loaded machine the default 200 ms busy timeout can drop the
+    // prompt builder's situation row while the evaluator writes — suspected
+    // cause of one failure under a parallel build (0 examples after the
+    // restart). Give the writers time.
+    let mut cfg = base_config();
+    cfg.rag.busy_timeout_ms = 5_000;
+    let mut rig = Rig::start(cfg, "rag", false);
     rig.mcu.send(&hello());
     rig.mcu.send(&trigger(42));
     let (_, a) = rig.mcu.advice(Duration::from_secs(3)).expect("advice");
@@ -226,6 +233,11 @@ fn the_rag_store_keeps_an_outcome_across_kill_9_and_a_restart() {
     let db = rusqlite::Connection::open(&path).unwrap();
     let outcomes: i64 = db.query_row("SELECT count(*) FROM outcomes WHERE effective = 1", [], |r| r.get(0)).unwrap();
     assert_eq!(outcomes, 1);
+    // The advice is linked to its situation, which is what retrieval finds.
+    let linked: i64 = db
+        .query_row("SELECT count(*) FROM advice a JOIN situations s ON s.id = a.situation_id", [], |r| r.get(0))
+        .unwrap();
+    assert!(linked >= 1, "the advice has no situation: {:?}", m.counters("prompt-builder"));
     drop(db);
     // Restart the whole set: the next similar trigger retrieves it as context.
     assert!(rig.services.stop(Duration::from_secs(5)));
