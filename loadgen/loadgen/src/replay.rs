@@ -465,16 +465,7 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let rate = if sent.seconds > 0.0 { ing.sent as f64 / sent.seconds } else { 0.0 };
     replay.insert("frame_rate_hz", rate.into());
     replay.insert("capture_damaged", cap.damaged.clone().map_or(serde_json::Value::Null, Into::into));
-    let d = &cap.damage;
-    replay.insert(
-        "capture_damage",
-        serde_json::json!({
-            "regions": d.regions,
-            "bytes_skipped": d.bytes_skipped,
-            "chunks_dropped": d.chunks_dropped,
-            "orphan_messages": d.orphan_messages,
-        }),
-    );
+    replay.insert("capture_damage", serde_json::to_value(cap.damage)?);
     if let Some(c) = &o.corrupt {
         replay.insert("corrupt", serde_json::to_value(c)?);
     }

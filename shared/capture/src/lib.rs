@@ -472,36 +472,6 @@ mod tests {
     use super::*;
     use hybridnav_protocol::{FIRMWARE_VERSION, Heartbeat, McuCounters, encode_to_vec};
 
-    #[test]
-    fn a_truncated_capture_keeps_every_record_before_the_damage() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("c.mcap");
-        let n = 20_000u64;
-        let bytes = |i: u64| [1, 2, (i >> 8) as u8 | 1, i as u8 | 1, 0];
-        // Unchunked (as while recording, or after a crash) and chunked (finished).
-        let mut w = CaptureWriter::create(&path, "test", &[]).unwrap();
-        for i in 0..n {
-            w.raw(Direction::McuToPi, 1000 + i, &bytes(i)).unwrap();
-        }
-        w.flush().unwrap();
-        let unchunked = std::fs::read(&path).unwrap();
-        w.finish().unwrap();
-        let chunked = std::fs::read(&path).unwrap();
-        assert!(read(&path).unwrap().damaged.is_none());
-        for whole in [unchunked, chunked] {
-            // Cut in the middle of the records: the ones before the cut survive.
-            std::fs::write(&path, &whole[..whole.len() / 2]).unwrap();
-            let c = read(&path).unwrap();
-            assert!(c.damaged.is_some(), "the cut is reported");
-            let kept = c.records.len() as u64;
-            assert!(kept > n / 4 && kept < n, "{kept}");
-            assert!(c.records.iter().enumerate().all(|(i, r)| r.bytes == bytes(i as u64)));
-            // Nothing readable at all is an error, not an empty capture.
-            std::fs::write(&path, &whole[..40]).unwrap();
-            assert!(read(&path).is_err());
-        }
-    }
-
     fn heartbeat() -> Message {
         Message::Heartbeat(Heartbeat { firmware: FIRMWARE_VERSION, uptime_ms: 5, counters: McuCounters::default() })
     }

@@ -27,7 +27,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// What a damaged file cost, beside [`Capture::damaged`] (the first damage, in words).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct Damage {
     /// Damaged regions skipped over (one per resynchronisation, or a truncated end).
     pub regions: u64,
@@ -180,6 +180,12 @@ impl Walk {
         }
     }
 
+    /// Notes a damaged region at byte `at`.
+    fn damaged(&mut self, at: usize, why: String) {
+        self.cap.damage.regions += 1;
+        self.cap.damaged.get_or_insert_with(|| format!("byte {at}: {why}"));
+    }
+
     /// The first offset after `from` where the walk can resume (the end of the buffer if none).
     fn resync(&self, buf: &[u8], from: usize) -> usize {
         (from..buf.len()).find(|&at| self.resumes_at(buf, at)).unwrap_or(buf.len())
@@ -270,9 +276,11 @@ pub fn read(path: &Path) -> Result<Capture, CaptureError> {
     let buf = std::fs::read(path).map_err(|source| CaptureError::Io { path: name.clone(), source })?;
     let mut walk = Walk::new();
     walk.seed_from_summary(&buf);
-    let mut at = if buf.starts_with(mcap::MAGIC) { mcap::MAGIC.len() } else { 0 };
-    if at == 0 {
+    let mut at = mcap::MAGIC.len();
+    if !buf.starts_with(mcap::MAGIC) {
+        at = walk.resync(&buf, 0);
         walk.damaged(0, "no MCAP magic at the start".into());
+        walk.cap.damage.bytes_skipped += at as u64;
     }
     while at < buf.len() {
         // A finished file ends with its footer's magic after the data end.
@@ -309,14 +317,6 @@ pub fn read(path: &Path) -> Result<Capture, CaptureError> {
         });
     }
     Ok(walk.cap)
-}
-
-impl Walk {
-    /// Notes a damaged region at byte `at`.
-    fn damaged(&mut self, at: usize, why: String) {
-        self.cap.damage.regions += 1;
-        self.cap.damaged.get_or_insert_with(|| format!("byte {at}: {why}"));
-    }
 }
 
 #[cfg(test)]
@@ -377,6 +377,32 @@ mod tests {
             at = next;
         }
         chunks
+    }
+
+    #[test]
+    fn a_truncated_capture_keeps_every_record_before_the_damage() {
+        let (unchunked, chunked) = layouts();
+        assert!(read_bytes(&chunked).unwrap().damaged.is_none());
+        for whole in [unchunked, chunked] {
+            // Cut in the middle of the records: the ones before the cut survive.
+            let c = read_bytes(&whole[..whole.len() / 2]).unwrap();
+            assert!(c.damaged.is_some(), "the cut is reported");
+            let kept = c.records.len() as u64;
+            assert!(kept > N / 4 && kept < N, "{kept}");
+            assert!(c.records.iter().enumerate().all(|(i, r)| r.bytes == bytes(i as u64)));
+            // Nothing readable at all is an error, not an empty capture.
+            assert!(read_bytes(&whole[..40]).is_err());
+        }
+    }
+
+    #[test]
+    fn a_damaged_magic_is_one_region_and_costs_no_record() {
+        let (_, mut file) = layouts();
+        file[1] = b'X';
+        let c = read_bytes(&file).unwrap();
+        assert_eq!(c.records.len() as u64, N);
+        assert_eq!(c.damage.regions, 1, "{:?}", c.damage);
+        assert!(c.damaged.as_deref().is_some_and(|d| d.contains("magic")), "{:?}", c.damaged);
     }
 
     #[test]
