@@ -66,6 +66,7 @@ use hybridnav_firmware::dqn::{
 use hybridnav_firmware::reward::step_reward;
 use hybridnav_firmware::{MotorCommand, Readings};
 use hybridnav_protocol::{Action, N_ACTIONS};
+use hybridnav_sim::collision::{Contact, robot_contact};
 use hybridnav_sim::world::episode_seed;
 use hybridnav_sim::{Outcome, World};
 use serde::Serialize;
@@ -139,6 +140,8 @@ pub struct TrainConfig {
     /// Agent steps the teacher looks ahead on copies of the world before it
     /// chooses (see [`TrainConfig::teacher`]); 0: the teacher network as is.
     pub teacher_lookahead: usize,
+    /// The teacher's side guard, millimetres (0: off): see [`guard`].
+    pub teacher_guard_mm: u16,
     /// After the teacher's episodes, the teacher labels every state the
     /// learner visits (DAgger, Ross et al. 2011) and the large-margin loss
     /// applies to those too, so the learner is taught in the states its own
@@ -171,7 +174,7 @@ impl Default for TrainConfig {
             epsilon_end: 0.05,
             epsilon_decay_share: 0.6,
             timeout_s: 60.0,
-            name: "dqn-trained-v3".into(),
+            name: "dqn-trained-v5".into(),
             teacher: None,
             teacher_episodes: 0,
             teacher_epsilon: 0.1,
@@ -179,6 +182,7 @@ impl Default for TrainConfig {
             demo_weight: 1.0,
             demo_share: 0.25,
             teacher_lookahead: 0,
+            teacher_guard_mm: 0,
             dagger: false,
             select_every: 0,
             select_episodes: 3,
@@ -292,29 +296,94 @@ fn score(
     cfg: &TrainConfig,
 ) -> SelectionRound {
     let (mut successes, mut collisions) = (0, 0);
-    let timeout_steps = (cfg.timeout_s * 10.0) as usize;
     for (wi, w) in worlds.iter().enumerate() {
         for j in 0..per_world {
             let mut world = w.clone();
             world.reset(episode_seed(cfg.seed ^ SELECTION_SEED_SALT, (wi * per_world + j) as u64));
-            let mut view = View::start(&mut world, ctx.ccfg.sensors);
-            let mut prev = Action::Stop;
-            for _ in 0..timeout_steps {
-                let a = greedy(actor, &view.inputs(actor, prev));
-                match agent_step(&mut world, &mut view, a, ctx).1 {
-                    Some(Outcome::Success) => successes += 1,
-                    Some(Outcome::Collision) => collisions += 1,
-                    Some(Outcome::Timeout) => {}
-                    None => {
-                        prev = a;
-                        continue;
-                    }
-                }
-                break;
+            match greedy_episode(&mut world, |v, prev| greedy(actor, &v.inputs(actor, prev)), ctx, cfg.timeout_s) {
+                Some(Outcome::Success) => successes += 1,
+                Some(Outcome::Collision) => collisions += 1,
+                _ => {}
             }
         }
     }
     SelectionRound { episode: round_episode, runs: worlds.len() * per_world, successes, collisions }
+}
+
+/// One episode of `world` (already reset) driven by `policy` without
+/// exploration, the way training drives; how it ended (`None`: the
+/// timeout).
+fn greedy_episode(
+    world: &mut World,
+    policy: impl Fn(&View, Action) -> Action,
+    ctx: &StepCtx,
+    timeout_s: f64,
+) -> Option<Outcome> {
+    let mut view = View::start(world, ctx.ccfg.sensors);
+    let mut prev = Action::Stop;
+    for _ in 0..(timeout_s * 10.0) as usize {
+        let a = policy(&view, prev);
+        if let Some(end) = agent_step(world, &mut view, a, ctx).1 {
+            return (end != Outcome::Timeout).then_some(end);
+        }
+        prev = a;
+    }
+    None
+}
+
+/// How a network's greedy episodes ended, by what it touched (see [`drive`]).
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct DriveCounts {
+    /// Episodes driven.
+    pub episodes: usize,
+    /// Of which reached the goal.
+    pub successes: usize,
+    /// Of which ended touching the map (an obstacle or the edge).
+    pub static_contacts: usize,
+    /// Of which ended touching a mover.
+    pub mover_contacts: usize,
+    /// Of which timed out.
+    pub timeouts: usize,
+}
+
+/// Drives the firmware network `blob` greedily — under the teacher's side
+/// guard ([`TrainConfig::teacher_guard_mm`]) when `guard_mm` > 0 — for
+/// `per_world` episodes in each of `worlds` (episode `k` of world `w` seeded
+/// `episode_seed(seed, w · per_world + k)`), the way training drives (full
+/// speed, one choice per 100 ms), and counts how the episodes ended: what a
+/// teacher is worth before a student is trained from it.
+pub fn drive(
+    blob: &[u8],
+    guard_mm: u16,
+    worlds: &mut [World],
+    per_world: usize,
+    seed: u64,
+    timeout_s: f64,
+) -> Result<DriveCounts, TrainError> {
+    let mlp = Mlp::from_blob(blob).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?;
+    let teacher = Teacher { mlp, lookahead: 0, guard_mm };
+    let ccfg = ControllerConfig::default();
+    let ctx = StepCtx { ccfg: &ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps.max(1)), gamma: 0.9 };
+    let mut c = DriveCounts::default();
+    for (wi, world) in worlds.iter_mut().enumerate() {
+        for k in 0..per_world {
+            world.reset(episode_seed(seed, (wi * per_world + k) as u64));
+            let end = greedy_episode(world, |v, prev| teacher.greedy(v, prev), &ctx, timeout_s);
+            c.episodes += 1;
+            match end {
+                Some(Outcome::Success) => c.successes += 1,
+                Some(_) => {
+                    let radius = world.config().robot.radius_m;
+                    match robot_contact(world.map(), world.movers(), world.pose().position(), radius) {
+                        Some(Contact::Mover(_)) => c.mover_contacts += 1,
+                        _ => c.static_contacts += 1,
+                    }
+                }
+                None => c.timeouts += 1,
+            }
+        }
+    }
+    Ok(c)
 }
 
 struct Transition {
@@ -488,11 +557,12 @@ fn agent_step(world: &mut World, view: &mut View, a: Action, ctx: &StepCtx) -> (
 struct Teacher {
     mlp: Mlp,
     lookahead: usize,
+    guard_mm: u16,
 }
 
 impl Teacher {
     fn greedy(&self, view: &View, prev: Action) -> Action {
-        greedy(&self.mlp, &view.inputs(&self.mlp, prev))
+        guard(greedy(&self.mlp, &view.inputs(&self.mlp, prev)), view.last_good, self.guard_mm)
     }
 
     /// The teacher's action in `world` as `view` sees it after `prev`.
@@ -530,6 +600,50 @@ impl Teacher {
             a = self.greedy(&v, a);
         }
         (ret, None)
+    }
+}
+
+/// Front reading below which the guard does not drive forward instead of a
+/// refused turn, millimetres: where the hand-set network itself calls the
+/// front blocked (its unit h7, 0.3 m).
+const GUARD_FRONT_OPEN_MM: u16 = 300;
+
+/// The side guard on a teacher's choice `a` at the sanitised readings `d`
+/// (front, left, right), `guard_mm` > 0: a turn toward a side that reads
+/// closer than `guard_mm` becomes forward where the front is open (beyond
+/// [`GUARD_FRONT_OPEN_MM`]) and the other turn where it is not; forward with
+/// either side closer than half of `guard_mm` becomes a turn away from the
+/// closer side. The hand-set network weighs the sides only against each other
+/// and the goal's bearing outweighs them, so it turns into and scrapes past
+/// obstacles at its flanks — most of its collisions on generated worlds (its
+/// pivot turns swing the body 5 cm toward the turn). The guard reads only what
+/// the student sees, so what it teaches is a function of the student's inputs.
+fn guard(a: Action, d: [u16; 3], guard_mm: u16) -> Action {
+    if guard_mm == 0 {
+        return a;
+    }
+    let [front, left, right] = d;
+    let a = match a {
+        Action::Left if left < guard_mm => {
+            if front > GUARD_FRONT_OPEN_MM {
+                Action::Forward
+            } else {
+                Action::Right
+            }
+        }
+        Action::Right if right < guard_mm => {
+            if front > GUARD_FRONT_OPEN_MM {
+                Action::Forward
+            } else {
+                Action::Left
+            }
+        }
+        a => a,
+    };
+    if a == Action::Forward && left.min(right) < guard_mm / 2 {
+        if left < right { Action::Right } else { Action::Left }
+    } else {
+        a
     }
 }
 
@@ -704,6 +818,7 @@ pub fn train(
         Some(b) => Some(Teacher {
             mlp: Mlp::from_blob(b).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?,
             lookahead: cfg.teacher_lookahead,
+            guard_mm: cfg.teacher_guard_mm,
         }),
         None => None,
     };
@@ -893,6 +1008,55 @@ mod tests {
     }
 
     #[test]
+    fn drive_counts_each_end_by_what_the_robot_touched() {
+        // The room's goal is 1.2 m ahead: forward reaches it, stop times out.
+        let counts = |a, guard_mm, world: World| drive(&always(a), guard_mm, &mut [world], 2, 3, 10.0).unwrap();
+        assert_eq!(counts(Action::Forward, 0, room()), DriveCounts { episodes: 2, successes: 2, ..Default::default() });
+        assert_eq!(counts(Action::Stop, 0, room()), DriveCounts { episodes: 2, timeouts: 2, ..Default::default() });
+        // Facing the wall with the goal behind: forward hits the map.
+        let wall = || {
+            World::new(room().map().clone(), Pose::new(1.7, 1.0, 0.0), Point::new(0.4, 1.0), Scenario::Static, 1)
+                .unwrap()
+        };
+        assert_eq!(
+            counts(Action::Forward, 0, wall()),
+            DriveCounts { episodes: 2, static_contacts: 2, ..Default::default() }
+        );
+        // Along the south wall 0.1 m away, "always left" (away from it, north)
+        // is left alone by the guard; "always right" turns into the wall and
+        // the guard sends it forward instead, to the goal.
+        let flank = || {
+            World::new(room().map().clone(), Pose::new(0.4, 0.15, 0.0), Point::new(1.6, 0.15), Scenario::Static, 1)
+                .unwrap()
+        };
+        assert_eq!(counts(Action::Right, 0, flank()).static_contacts, 2);
+        assert_eq!(counts(Action::Right, 500, flank()).successes, 2);
+    }
+
+    #[test]
+    fn the_guard_turns_the_teacher_away_from_a_close_flank_and_nowhere_else() {
+        use Action::{Forward, Left, Right, Stop};
+        // A turn toward a side closer than the guard: forward where the front is open, else the other turn.
+        assert_eq!(guard(Left, [1000, 400, 1500], 500), Forward);
+        assert_eq!(guard(Left, [250, 400, 1500], 500), Right);
+        assert_eq!(guard(Right, [1000, 1500, 499], 500), Forward);
+        assert_eq!(guard(Right, [300, 1500, 100], 500), Left);
+        // Forward past a side closer than half the guard: away from the closer side.
+        assert_eq!(guard(Forward, [1000, 200, 1500], 500), Right);
+        assert_eq!(guard(Forward, [1000, 1500, 249], 500), Left);
+        // A refused turn that would scrape a flank turns away from it instead.
+        assert_eq!(guard(Left, [1000, 100, 1500], 500), Right);
+        // Room on the side turned to, forward with the flanks clear, stop: unchanged.
+        assert_eq!(guard(Left, [200, 500, 100], 500), Left);
+        assert_eq!(guard(Forward, [1000, 250, 250], 500), Forward);
+        assert_eq!(guard(Stop, [30, 30, 30], 500), Stop);
+        // Off: the network's choice, whatever the readings.
+        for a in Action::ALL {
+            assert_eq!(guard(a, [30, 30, 30], 0), a);
+        }
+    }
+
+    #[test]
     fn the_best_round_is_kept_and_the_earlier_one_on_a_tie() {
         let round = |episode, successes, collisions| SelectionRound { episode, runs: 10, successes, collisions };
         let mut s = Selection::default();
@@ -948,13 +1112,13 @@ mod tests {
         let ccfg = ControllerConfig::default();
         let ctx = StepCtx { ccfg: &ccfg, agent_steps: 10, gamma: 0.9 };
         let view = View::start(&mut world, ccfg.sensors);
-        let plain = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 0 };
+        let plain = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 0, guard_mm: 0 };
         assert_eq!(plain.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
         // Driven by the network alone, the copy collides within the lookahead.
         let (mut copy, mut v) = (world.clone(), view.clone());
         let end = (0..=10).find_map(|_| agent_step(&mut copy, &mut v, Action::Forward, &ctx).1);
         assert_eq!(end, Some(Outcome::Collision));
-        let rollout = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 10 };
+        let rollout = Teacher { mlp: Mlp::from_blob(&blob).unwrap(), lookahead: 10, guard_mm: 0 };
         assert_ne!(rollout.choose(&world, &view, Action::Stop, &ctx), Action::Forward);
     }
 

@@ -8,7 +8,7 @@ use crate::experiment::TRAIN_MAPS;
 use crate::{plot, start_goal, write_json};
 use anyhow::Context;
 use clap::Args;
-use hybridnav_dqn::{TrainConfig, train};
+use hybridnav_dqn::{TrainConfig, Trained, train};
 use hybridnav_sim::{OccupancyGrid, Scenario, World, WorldConfig};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -29,7 +29,7 @@ pub struct TrainDqnArgs {
     #[arg(long, default_value_t = 1000)]
     generated_seed: u64,
     /// The blob's name (in its header).
-    #[arg(long, default_value = "dqn-trained-v3")]
+    #[arg(long, default_value = "dqn-trained-v5")]
     name: String,
     /// Training episodes (cycling over maps × {static, dynamic}).
     #[arg(long, default_value_t = 2000)]
@@ -74,9 +74,16 @@ pub struct TrainDqnArgs {
     /// takes the best (a rollout correction); 0: the network as is.
     #[arg(long, default_value_t = 0)]
     teacher_lookahead: usize,
+    /// The teacher's side guard, millimetres: a turn toward a side closer
+    /// than this, or forward with a side closer than half of it, becomes the
+    /// way away (`hybridnav_dqn`'s `guard`); 0: the network as is. The
+    /// shipped `dqn-trained-v5` was trained with 500 (v3 with 0).
+    #[arg(long, default_value_t = 500)]
+    teacher_guard_mm: u16,
     /// After the teacher's episodes, the teacher labels every state the
-    /// learner visits (DAgger) and the large-margin loss teaches those too.
-    #[arg(long)]
+    /// learner visits (DAgger) and the large-margin loss teaches those too;
+    /// on by default (v5), `--dagger false` for v3's recipe.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, num_args = 0..=1, default_missing_value = "true")]
     dagger: bool,
     /// The learner's initial ε (after the teacher's episodes).
     #[arg(long, default_value_t = 0.3)]
@@ -99,10 +106,37 @@ pub struct TrainDqnArgs {
     progress: bool,
 }
 
-/// Runs the training.
+/// Runs the training: builds the worlds and the configuration, trains, and
+/// writes the blob, its log and the learning curves.
 pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     a.maps = crate::gen_maps::expand(&a.maps)?;
+    let mut worlds = training_worlds(&a)?;
+    let cfg = train_config(&a);
+    let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
+    let trained = train(&mut worlds, &cfg, |e| {
+        if let Some(b) = &bar {
+            b.set_message(format!("ε {:.2} {}", e.epsilon, e.outcome));
+            b.inc(1);
+        }
+    })?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    std::fs::write(&a.out, &trained.blob).with_context(|| format!("cannot write {}", a.out.display()))?;
+    let blocks = learning_blocks(&trained, a.block);
+    write_log_and_curves(&a, &cfg, &trained, &blocks, wall_s)?;
+    print_summary(&a, &trained, &blocks, wall_s);
+    Ok(())
+}
+
+/// The training worlds: the generated ones first, then the `--maps`, each
+/// static and dynamic.
+fn training_worlds(a: &TrainDqnArgs) -> anyhow::Result<Vec<World>> {
     let mut grids = Vec::new();
     for seed in a.generated_seed..a.generated_seed + a.generated {
         let g = hybridnav_sim::generate::barn_like(seed)?;
@@ -124,7 +158,12 @@ pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let cfg = TrainConfig {
+    Ok(worlds)
+}
+
+/// The trainer's configuration from the flags.
+fn train_config(a: &TrainDqnArgs) -> TrainConfig {
+    TrainConfig {
         episodes: a.episodes,
         seed: a.seed,
         inputs: a.inputs,
@@ -139,38 +178,39 @@ pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
         demo_weight: a.demo_weight,
         epsilon_start: a.epsilon_start,
         teacher_lookahead: a.teacher_lookahead,
+        teacher_guard_mm: a.teacher_guard_mm,
         dagger: a.dagger,
         select_every: a.select_every,
         select_episodes: a.select_episodes,
         name: a.name.clone(),
         ..TrainConfig::default()
-    };
-    let bar = a.progress.then(|| indicatif::ProgressBar::new(a.episodes as u64));
-    let trained = train(&mut worlds, &cfg, |e| {
-        if let Some(b) = &bar {
-            b.set_message(format!("ε {:.2} {}", e.epsilon, e.outcome));
-            b.inc(1);
-        }
-    })?;
-    if let Some(b) = &bar {
-        b.finish_and_clear();
     }
-    let wall_s = t0.elapsed().as_secs_f64();
-    if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
-    }
-    std::fs::write(&a.out, &trained.blob).with_context(|| format!("cannot write {}", a.out.display()))?;
-    let blocks: Vec<(f64, f64, f64)> = trained
+}
+
+/// One point of the learning curve per `block` episodes: (episodes so far,
+/// success share, mean return).
+fn learning_blocks(trained: &Trained, block: usize) -> Vec<(f64, f64, f64)> {
+    trained
         .episodes
-        .chunks(a.block.max(1))
+        .chunks(block.max(1))
         .enumerate()
         .map(|(i, b)| {
             let n = b.len() as f64;
             let s = b.iter().filter(|e| e.outcome == "success").count() as f64 / n;
             let r = b.iter().map(|e| f64::from(e.episode_return)).sum::<f64>() / n;
-            (((i + 1) * a.block) as f64, s, r)
+            (((i + 1) * block.max(1)) as f64, s, r)
         })
-        .collect();
+        .collect()
+}
+
+/// The training log (`<out>.json`) and the two learning curves beside the blob.
+fn write_log_and_curves(
+    a: &TrainDqnArgs,
+    cfg: &TrainConfig,
+    trained: &Trained,
+    blocks: &[(f64, f64, f64)],
+    wall_s: f64,
+) -> anyhow::Result<()> {
     let stem = a.out.with_extension("");
     write_json(
         &stem.with_extension("json"),
@@ -195,8 +235,12 @@ pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
         "DQN training: mean return per block",
         ("episodes", "return"),
         &curve(2),
-    )?;
-    for (x, s, r) in &blocks {
+    )
+}
+
+/// The learning curve, the selection rounds and the run's size on stdout.
+fn print_summary(a: &TrainDqnArgs, trained: &Trained, blocks: &[(f64, f64, f64)], wall_s: f64) {
+    for (x, s, r) in blocks {
         println!("episodes {x:>5.0}: success {:>3.0}%  mean return {r:>7.2}", s * 100.0);
     }
     for r in &trained.selection {
@@ -213,5 +257,4 @@ pub fn run(mut a: TrainDqnArgs) -> anyhow::Result<()> {
         a.out.display(),
         trained.blob.len()
     );
-    Ok(())
 }
