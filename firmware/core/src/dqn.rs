@@ -64,12 +64,13 @@ const HEADER: usize = 24;
 /// Blob flag: the weights were trained (not set by hand).
 pub const FLAG_TRAINED: u8 = 1;
 
-/// The blob the firmware ships: `dqn-trained-v3`, a 9-16-16-4 network trained
+/// The blob the firmware ships: `dqn-trained-v5`, a 9-16-16-4 network trained
 /// in the simulator on 200 generated BARN-style worlds and the training maps
-/// (`loadgen train-dqn`: DQN from the hand-set network's demonstrations;
+/// (`loadgen train-dqn`: DQN from the demonstrations of the hand-set network
+/// under a side guard, which also labels the learner's own states — DAgger;
 /// command, seed, time and learning curve in docs/experiment.md). Its header
 /// says it was trained.
-pub static DEFAULT_BLOB: &[u8] = include_bytes!("../blobs/dqn-trained-v3.bin");
+pub static DEFAULT_BLOB: &[u8] = include_bytes!("../blobs/dqn-trained-v5.bin");
 
 /// The hand-set reactive network (see `examples/write_reactive_blob.rs`): not
 /// trained, the baseline a trained blob is compared with.
@@ -793,7 +794,7 @@ mod tests {
     #[test]
     fn the_shipped_blob_is_the_trained_one_and_says_so() {
         let mlp = Mlp::from_blob(DEFAULT_BLOB).unwrap();
-        assert_eq!((mlp.name(), mlp.trained(), mlp.widths()), ("dqn-trained-v3", true, &[9, 16, 16, 4][..]));
+        assert_eq!((mlp.name(), mlp.trained(), mlp.widths()), ("dqn-trained-v5", true, &[9, 16, 16, 4][..]));
         let act = |d: [u16; 3], b: f32| argmax(&mlp.forward(&dqn_inputs(9, d, None, 2000, Some(b), Action::Forward))).0;
         // What it learned: open road with the goal ahead, drive.
         assert_eq!(act([2000, 2000, 2000], 0.0), Action::Forward);
