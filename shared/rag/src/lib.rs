@@ -229,6 +229,12 @@ CREATE TABLE IF NOT EXISTS deadlocks (
 CREATE INDEX IF NOT EXISTS deadlocks_by_situation ON deadlocks(situation_id);
 ";
 
+/// How far back, milliseconds, [`Store::insert_situation`] links advice of
+/// the same trigger id that was stored before its situation: an advice comes
+/// within its deadline (≤ 1 s) of the trigger, and trigger ids repeat across
+/// MCU boots, so an orphan older than this belongs to another trigger.
+pub const ORPHAN_LINK_WINDOW_MS: i64 = 10_000;
+
 fn features_blob(f: &Features) -> Vec<u8> {
     f.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -326,7 +332,12 @@ impl Store {
     }
 
     /// Records a trigger (and a deadlock episode for DeadlockResolution);
-    /// returns the situation's row id.
+    /// returns the situation's row id. The prompt builder stores a situation
+    /// after it has published the prompt, so the advice — and even its outcome
+    /// — can be stored first: advice of this trigger id stored without a
+    /// situation in the last [`ORPHAN_LINK_WINDOW_MS`] is linked to it here
+    /// (and a deadlock episode takes the outcome that came before it), so
+    /// every order of the three writes ends in the same rows.
     pub fn insert_situation(&mut self, t: &Trigger, boot_id: u32, now_ms: i64) -> Result<i64, RagError> {
         let f = features(t);
         let tx = self.conn.transaction()?;
@@ -341,6 +352,22 @@ impl Store {
             tx.execute(
                 "INSERT INTO deadlocks (situation_id, states, actions, resolved, created_ms) VALUES (?1, ?2, ?3, NULL, ?4)",
                 params![id, recent_states.as_slice(), actions, now_ms],
+            )?;
+        }
+        let linked = tx.execute(
+            "UPDATE advice SET situation_id = ?1 WHERE situation_id IS NULL AND trigger_id = ?2 AND created_ms >= ?3",
+            params![id, t.id, now_ms.saturating_sub(ORPHAN_LINK_WINDOW_MS)],
+        )?;
+        if linked > 0 {
+            // The label an outcome or horizon would have set, had the situation been there.
+            tx.execute(
+                "UPDATE deadlocks SET resolved = COALESCE(
+                    (SELECT h.good FROM horizons h JOIN advice a ON a.id = h.advice_row
+                     WHERE a.situation_id = ?1 ORDER BY h.created_ms DESC LIMIT 1),
+                    (SELECT o.effective FROM outcomes o JOIN advice a ON a.id = o.advice_row
+                     WHERE a.situation_id = ?1 ORDER BY o.created_ms DESC LIMIT 1))
+                 WHERE situation_id = ?1",
+                params![id],
             )?;
         }
         tx.commit()?;

@@ -85,6 +85,37 @@ fn an_advice_stored_before_its_situation_is_linked_by_its_outcome() {
     assert_eq!(got[0].effective, Some(true));
 }
 
+/// The prompt builder stores the situation after publishing the prompt, so
+/// the advice and its outcome can both be stored first (the e2e RAG-restart
+/// test met this order): the situation links them when it arrives, and a
+/// deadlock takes the outcome's verdict — but not an orphan of an earlier
+/// boot's trigger with the same id.
+#[test]
+fn an_advice_and_its_outcome_stored_before_the_situation_are_linked_by_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open(&dir, 1000);
+    s.insert_advice(&advice(7, 1), r#"{"action":"right"}"#, 1_000).unwrap();
+    s.insert_advice(&advice(11, 1), r#"{"action":"left"}"#, 60_000).unwrap();
+    assert_eq!(s.insert_outcome(&outcome(11, 1, -0.2, 0.1), 60_001).unwrap(), Some(true));
+    s.insert_situation(&high_risk(1, [50, 2000, 300]), 7, 60_002).unwrap();
+    let got = s.retrieve(&high_risk(2, [60, 1900, 350]), 3).unwrap();
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert_eq!((got[0].answer.as_str(), got[0].effective), (r#"{"action":"left"}"#, Some(true)));
+    let orphans: i64 =
+        s.conn.query_row("SELECT count(*) FROM advice WHERE situation_id IS NULL", [], |r| r.get(0)).unwrap();
+    assert_eq!(orphans, 1, "the old advice 7 stays unlinked");
+    // A deadlock whose escape was judged before its situation was stored.
+    let ctx = TriggerContext::DeadlockResolution {
+        recent_states: HVec::from_slice(&[1, 2, 1, 2]).unwrap(),
+        recent_actions: HVec::from_slice(&[Action::Left, Action::Right, Action::Left, Action::Right]).unwrap(),
+        progress_mm: 0,
+    };
+    s.insert_advice(&advice(50, 5), "escape", 70_000).unwrap();
+    s.insert_outcome(&outcome(50, 5, -0.1, 0.2), 70_001).unwrap();
+    s.insert_situation(&trigger(5, [300, 300, 300], ctx), 0, 70_002).unwrap();
+    assert_eq!(s.deadlock_stats().unwrap(), (1, 1));
+}
+
 #[test]
 fn verified_good_first_then_unmeasured_then_failures() {
     let dir = tempfile::tempdir().unwrap();
