@@ -205,10 +205,12 @@ fn kill_9_of_a_service_is_restarted_by_the_supervisor_and_the_next_trigger_is_an
 fn the_rag_store_keeps_an_outcome_across_kill_9_and_a_restart() {
     let _x = exclusive();
     // Not a test of a busy store (a_locked_or_full_store_never_stops_advice
-    // is): under a loaded machine the default 200 ms busy timeout can drop the
-    // prompt builder's situation row while the evaluator writes — suspected
-    // cause of one failure under a parallel build (0 examples after the
-    // restart). Give the writers time.
+    // is): give the writers time under a loaded machine. Its intermittent
+    // "the advice has no situation" was the store's, not the machine's: the
+    // prompt builder stores the situation after publishing the prompt, so the
+    // advice and this test's outcome could be stored first and never linked
+    // (now `Store::insert_situation` links them; hybridnav-rag's
+    // an_advice_and_its_outcome_stored_before_the_situation_are_linked_by_it).
     let mut cfg = base_config();
     cfg.rag.busy_timeout_ms = 5_000;
     let mut rig = Rig::start(cfg, "rag", false);
