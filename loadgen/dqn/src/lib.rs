@@ -44,6 +44,12 @@
 //!   actions the same way and takes the best discounted return — a rollout
 //!   correction of its network where a collision is coming, the network's
 //!   own choice everywhere else.
+//! * The teacher can be guarded (`teacher_guard_mm`): its turns toward a
+//!   flank closer than the guard, and its forward past one closer than half
+//!   of it, become the way away — the hand-set network's own failures are
+//!   mostly such scrapes. The guard reads only the student's inputs, so the
+//!   teacher stays a function of what the student sees ([`drive`] counts
+//!   how a guarded teacher's episodes end).
 //! * With `dagger`, the teacher also labels every state the learner visits
 //!   after the teacher's episodes (DAgger, Ross et al. 2011), and the
 //!   large-margin loss applies to those: the learner is taught in the states
@@ -140,7 +146,10 @@ pub struct TrainConfig {
     /// Agent steps the teacher looks ahead on copies of the world before it
     /// chooses (see [`TrainConfig::teacher`]); 0: the teacher network as is.
     pub teacher_lookahead: usize,
-    /// The teacher's side guard, millimetres (0: off): see [`guard`].
+    /// The teacher's side guard, millimetres (0: off; `loadgen train-dqn`'s
+    /// default and the shipped v5's: 500): a turn toward a side closer than
+    /// this becomes forward (front open) or the other turn, forward with a
+    /// side closer than half of it a turn away (the crate docs).
     pub teacher_guard_mm: u16,
     /// After the teacher's episodes, the teacher labels every state the
     /// learner visits (DAgger, Ross et al. 2011) and the large-margin loss
