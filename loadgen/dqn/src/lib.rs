@@ -369,10 +369,9 @@ pub fn drive(
     seed: u64,
     timeout_s: f64,
 ) -> Result<DriveCounts, TrainError> {
-    let mlp = Mlp::from_blob(blob).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?;
-    let teacher = Teacher { mlp, lookahead: 0, guard_mm };
+    let teacher = Teacher::from_blob(blob, 0, guard_mm)?;
     let ccfg = ControllerConfig::default();
-    let ctx = StepCtx { ccfg: &ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps.max(1)), gamma: 0.9 };
+    let ctx = StepCtx::new(&ccfg, 0.9);
     let mut c = DriveCounts::default();
     for (wi, world) in worlds.iter_mut().enumerate() {
         for k in 0..per_world {
@@ -570,6 +569,13 @@ struct Teacher {
 }
 
 impl Teacher {
+    /// The teacher of a firmware blob (refused with the reactive shape when it
+    /// does not load).
+    fn from_blob(blob: &[u8], lookahead: usize, guard_mm: u16) -> Result<Teacher, TrainError> {
+        let mlp = Mlp::from_blob(blob).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?;
+        Ok(Teacher { mlp, lookahead, guard_mm })
+    }
+
     fn greedy(&self, view: &View, prev: Action) -> Action {
         guard(greedy(&self.mlp, &view.inputs(&self.mlp, prev)), view.last_good, self.guard_mm)
     }
@@ -661,6 +667,13 @@ struct StepCtx<'a> {
     ccfg: &'a ControllerConfig,
     agent_steps: usize,
     gamma: f32,
+}
+
+impl<'a> StepCtx<'a> {
+    /// The controller's agent period (at least one 10 ms step) under `ccfg`.
+    fn new(ccfg: &'a ControllerConfig, gamma: f32) -> Self {
+        StepCtx { ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps.max(1)), gamma }
+    }
 }
 
 /// The teacher acts in the first `teacher_episodes` episodes (when it exists).
@@ -824,16 +837,11 @@ pub fn train(
     let mut rng = oorandom::Rand32::new(cfg.seed);
     let mut learner = Learner::new(cfg, &mut rng, &dev)?;
     let teacher = match &cfg.teacher {
-        Some(b) => Some(Teacher {
-            mlp: Mlp::from_blob(b).map_err(|_| TrainError::Shape(vec![DQN_INPUTS, N_ACTIONS]))?,
-            lookahead: cfg.teacher_lookahead,
-            guard_mm: cfg.teacher_guard_mm,
-        }),
+        Some(b) => Some(Teacher::from_blob(b, cfg.teacher_lookahead, cfg.teacher_guard_mm)?),
         None => None,
     };
     let ccfg = ControllerConfig::default();
-    let ctx =
-        StepCtx { ccfg: &ccfg, agent_steps: usize::from(ccfg.learning.agent_period_steps.max(1)), gamma: cfg.gamma };
+    let ctx = StepCtx::new(&ccfg, cfg.gamma);
     let mut mem = Memory {
         replay: Vec::with_capacity(cfg.replay.min(1 << 20)),
         next_slot: 0,
