@@ -1048,6 +1048,17 @@ mod tests {
         };
         assert_eq!(counts(Action::Right, 0, flank()).static_contacts, 2);
         assert_eq!(counts(Action::Right, 500, flank()).successes, 2);
+        // Twenty movers walking the line halfway to the goal, nothing else in
+        // the way: forward ends on a mover, never on the map.
+        let crowd = || {
+            let movers = hybridnav_sim::movers::MoverParams { count: 20, ..Default::default() };
+            let cfg = hybridnav_sim::WorldConfig { movers, ..Default::default() };
+            World::with_config(room().map().clone(), room().start(), room().goal(), Scenario::Dynamic, 1, cfg).unwrap()
+        };
+        assert_eq!(
+            counts(Action::Forward, 0, crowd()),
+            DriveCounts { episodes: 2, mover_contacts: 2, ..Default::default() }
+        );
     }
 
     #[test]
