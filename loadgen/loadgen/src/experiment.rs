@@ -162,6 +162,21 @@ pub struct ExperimentArgs {
 }
 
 impl ExperimentArgs {
+    /// Refuses arguments that leave nothing to measure or break the split,
+    /// before anything trains.
+    fn check(&self) -> anyhow::Result<()> {
+        if self.maps.is_empty() {
+            bail!("--maps is empty: nothing to measure");
+        }
+        if self.episodes == 0 {
+            bail!("--episodes is 0: nothing to measure (at least 1 per method, scenario and map)");
+        }
+        if let Some(m) = self.maps.iter().find(|m| self.train_maps.contains(m)) {
+            bail!("{} is both a training and a measured map: the split must be disjoint", m.display());
+        }
+        Ok(())
+    }
+
     fn apply_quick(&mut self) {
         if !self.quick {
             return;
@@ -992,12 +1007,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
     a.maps = crate::gen_maps::expand(&a.maps)?;
     a.train_maps = crate::gen_maps::expand(&a.train_maps)?;
     a.apply_quick();
-    if a.maps.is_empty() {
-        bail!("--maps is empty: nothing to measure");
-    }
-    if let Some(m) = a.maps.iter().find(|m| a.train_maps.contains(m)) {
-        bail!("{} is both a training and a measured map: the split must be disjoint", m.display());
-    }
+    a.check()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let svc = service_config(a.config.as_deref())?;
     let mut plan = Plan {
@@ -1054,4 +1064,31 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
     std::fs::write(a.out.join("results.md"), &md).context("cannot write results.md")?;
     println!("{md}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: ExperimentArgs,
+    }
+
+    fn args(extra: &[&str]) -> ExperimentArgs {
+        Cli::try_parse_from([&["experiment"], extra].concat()).unwrap().a
+    }
+
+    #[test]
+    fn arguments_that_measure_nothing_or_break_the_split_are_refused_up_front() {
+        assert!(args(&[]).check().is_ok());
+        let err = |extra: &[&str]| args(extra).check().unwrap_err().to_string();
+        assert!(err(&["--episodes", "0"]).contains("--episodes is 0"));
+        assert!(err(&["--maps", "a.yaml", "--train-maps", "b.yaml,a.yaml"]).contains("a.yaml is both"));
+        let mut empty = args(&[]);
+        empty.maps.clear();
+        assert!(empty.check().unwrap_err().to_string().contains("--maps is empty"));
+    }
 }
