@@ -229,11 +229,31 @@ CREATE TABLE IF NOT EXISTS deadlocks (
 CREATE INDEX IF NOT EXISTS deadlocks_by_situation ON deadlocks(situation_id);
 ";
 
-/// How far back, milliseconds, [`Store::insert_situation`] links advice of
-/// the same trigger id that was stored before its situation: an advice comes
-/// within its deadline (≤ 1 s) of the trigger, and trigger ids repeat across
-/// MCU boots, so an orphan older than this belongs to another trigger.
+/// How far apart, milliseconds, an advice and a situation of the same
+/// trigger id may have been stored to belong together: an advice comes within
+/// its deadline (≤ 1 s) of the trigger, and trigger ids repeat across MCU
+/// boots, so a situation (or an orphan advice) further away belongs to
+/// another trigger. Every link between the two ([`Store::insert_advice`],
+/// [`Store::insert_situation`], the lazy link at outcome and horizon time)
+/// keeps to it.
 pub const ORPHAN_LINK_WINDOW_MS: i64 = 10_000;
+
+/// The situation an advice of `trigger_id` stored at `advice_ms` belongs to:
+/// the latest of that trigger id stored within [`ORPHAN_LINK_WINDOW_MS`] of it.
+fn situation_of(conn: &Connection, trigger_id: u32, advice_ms: i64) -> Result<Option<i64>, RagError> {
+    Ok(conn
+        .query_row(
+            "SELECT id FROM situations WHERE trigger_id = ?1 AND created_ms BETWEEN ?2 AND ?3
+             ORDER BY id DESC LIMIT 1",
+            params![
+                trigger_id,
+                advice_ms.saturating_sub(ORPHAN_LINK_WINDOW_MS),
+                advice_ms.saturating_add(ORPHAN_LINK_WINDOW_MS)
+            ],
+            |r| r.get(0),
+        )
+        .optional()?)
+}
 
 fn features_blob(f: &Features) -> Vec<u8> {
     f.iter().flat_map(|x| x.to_le_bytes()).collect()
@@ -466,14 +486,7 @@ impl Store {
     /// Records an advice under the latest situation of its trigger id; returns its
     /// row id. `answer` is the text the model (or fallback) produced.
     pub fn insert_advice(&mut self, a: &Advice, answer: &str, now_ms: i64) -> Result<i64, RagError> {
-        let situation_id: Option<i64> = self
-            .conn
-            .query_row(
-                "SELECT id FROM situations WHERE trigger_id = ?1 ORDER BY id DESC LIMIT 1",
-                params![a.trigger_id],
-                |r| r.get(0),
-            )
-            .optional()?;
+        let situation_id = situation_of(&self.conn, a.trigger_id, now_ms)?;
         self.conn.execute(
             "INSERT INTO advice (situation_id, advice_id, trigger_id, round, source, answer, created_ms)
              VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
@@ -487,26 +500,20 @@ impl Store {
     /// arrives, possibly before the prompt builder has written the situation)
     /// is linked to it here, so it is retrieved like any other.
     fn advice_row(&mut self, advice_id: u32) -> Result<Option<(i64, Option<i64>)>, RagError> {
-        let row: Option<(i64, Option<i64>, u32)> = self
+        let row: Option<(i64, Option<i64>, u32, i64)> = self
             .conn
             .query_row(
-                "SELECT id, situation_id, trigger_id FROM advice WHERE advice_id = ?1 ORDER BY id DESC LIMIT 1",
+                "SELECT id, situation_id, trigger_id, created_ms FROM advice WHERE advice_id = ?1
+                 ORDER BY id DESC LIMIT 1",
                 params![advice_id],
-                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
             )
             .optional()?;
-        let Some((id, situation_id, trigger_id)) = row else { return Ok(None) };
+        let Some((id, situation_id, trigger_id, advice_ms)) = row else { return Ok(None) };
         if situation_id.is_some() {
             return Ok(Some((id, situation_id)));
         }
-        let situation_id: Option<i64> = self
-            .conn
-            .query_row(
-                "SELECT id FROM situations WHERE trigger_id = ?1 ORDER BY id DESC LIMIT 1",
-                params![trigger_id],
-                |r| r.get(0),
-            )
-            .optional()?;
+        let situation_id = situation_of(&self.conn, trigger_id, advice_ms)?;
         if let Some(sid) = situation_id {
             self.conn.execute("UPDATE advice SET situation_id = ?1 WHERE id = ?2", params![sid, id])?;
         }

@@ -116,6 +116,28 @@ fn an_advice_and_its_outcome_stored_before_the_situation_are_linked_by_it() {
     assert_eq!(s.deadlock_stats().unwrap(), (1, 1));
 }
 
+/// Trigger ids restart at every MCU boot: an advice that beats its
+/// situation into the store must not be linked — by its own insert or by its
+/// outcome — to an earlier boot's situation of the same id, but to its own
+/// when that arrives.
+#[test]
+fn an_early_advice_is_not_linked_to_an_earlier_boots_situation_of_the_same_trigger_id() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open(&dir, 1000);
+    let old = s.insert_situation(&high_risk(1, [50, 2000, 300]), 1, 1_000).unwrap();
+    s.insert_advice(&advice(11, 1), r#"{"action":"right"}"#, 1_100).unwrap();
+    // A minute later, the next boot's trigger 1: advice and outcome first.
+    s.insert_advice(&advice(21, 1), r#"{"action":"left"}"#, 61_000).unwrap();
+    assert_eq!(s.insert_outcome(&outcome(21, 1, -0.2, 0.1), 61_001).unwrap(), Some(true));
+    let new = s.insert_situation(&high_risk(1, [60, 1900, 350]), 2, 61_002).unwrap();
+    let linked = |sid: i64| -> Vec<u32> {
+        let mut q = s.conn.prepare("SELECT advice_id FROM advice WHERE situation_id = ?1 ORDER BY id").unwrap();
+        q.query_map([sid], |r| r.get(0)).unwrap().map(Result::unwrap).collect()
+    };
+    assert_eq!(linked(old), vec![11]);
+    assert_eq!(linked(new), vec![21]);
+}
+
 #[test]
 fn verified_good_first_then_unmeasured_then_failures() {
     let dir = tempfile::tempdir().unwrap();
