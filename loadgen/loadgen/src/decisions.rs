@@ -81,8 +81,9 @@ pub struct DecisionRecord {
     pub model_margin: Option<f32>,
     /// Why the fallback gave the final answer, if it did (`deadline`, `margin`, …).
     pub fallback_reason: Option<String>,
-    /// The trigger itself.
-    #[serde(skip)]
+    /// The trigger itself (written so that its prompt can be rebuilt
+    /// offline: `hybridnav-lora` distils these records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trigger: Option<Trigger>,
 }
 

@@ -59,6 +59,9 @@ pub struct EngineConfig {
     pub context: u32,
     /// Most tokens generated.
     pub max_tokens: u32,
+    /// A LoRA adapter (GGUF) and its scale, applied where candidates are
+    /// scored ([`Engine::score`]); generation runs on the base model.
+    pub lora: Option<(std::path::PathBuf, f32)>,
 }
 
 /// One answer and what it cost.
@@ -179,10 +182,18 @@ pub struct LlamaEngine {
     cache: HashMap<String, Cached>,
     current: Option<Current>,
     cost: CostModel,
+    lora: Option<Lora>,
     /// Prefix lookups that found a kept state.
     pub hits: u64,
     /// Prefix lookups that had to evaluate the prefix.
     pub misses: u64,
+}
+
+/// A loaded LoRA adapter, its scale and whether the context applies it now.
+struct Lora {
+    adapter: llama_cpp_2::model::LlamaLoraAdapter,
+    scale: f32,
+    applied: bool,
 }
 
 /// The engine's running estimate of what a request costs, from which it
@@ -254,9 +265,9 @@ impl Default for CostModel {
 /// Marks the end of the user prefix in the rendered chat; never part of a prompt.
 const SPLIT_MARK: &str = "\u{1}HYBRIDNAV-SPLIT\u{1}";
 
-/// The process's llama.cpp backend: initialised once (llama.cpp refuses a
+/// The process's llama.cpp backend (its logs silenced): initialised once (llama.cpp refuses a
 /// second initialisation) and kept, so that several engines may share it.
-fn backend() -> Result<&'static LlamaBackend, EngineError> {
+pub fn backend() -> Result<&'static LlamaBackend, EngineError> {
     static BACKEND: std::sync::Mutex<Option<&'static LlamaBackend>> = std::sync::Mutex::new(None);
     let mut b = BACKEND.lock().map_err(|_| llama("backend lock poisoned"))?;
     if let Some(b) = *b {
@@ -277,9 +288,26 @@ impl LlamaEngine {
             return Err(EngineError::Llama(format!("model file {} does not exist", model_path.display())));
         }
         let backend = backend()?;
-        let model = LlamaModel::load_from_file(backend, model_path, &LlamaModelParams::default()).map_err(|e| {
+        let mut model = LlamaModel::load_from_file(backend, model_path, &LlamaModelParams::default()).map_err(|e| {
             EngineError::Llama(format!("cannot load {}: {e} (corrupt or not a GGUF model?)", model_path.display()))
         })?;
+        // The adapter is created on the model before it is leaked (llama.cpp
+        // frees it with the model) and set on the context below.
+        let adapter = match &cfg.lora {
+            Some((path, scale)) if path.is_file() => Some((
+                model.lora_adapter_init(path).map_err(|e| {
+                    EngineError::Llama(format!(
+                        "cannot load the LoRA adapter {}: {e} (not for this model?)",
+                        path.display()
+                    ))
+                })?,
+                *scale,
+            )),
+            Some((path, _)) => {
+                return Err(EngineError::Llama(format!("LoRA adapter {} does not exist", path.display())));
+            }
+            None => None,
+        };
         let model: &'static LlamaModel = Box::leak(Box::new(model));
         let n_ctx = NonZeroU32::new(cfg.context).ok_or_else(|| llama("context must be > 0"))?;
         let threads = i32::try_from(cfg.threads).unwrap_or(1).max(1);
@@ -303,9 +331,27 @@ impl LlamaEngine {
             cache: HashMap::new(),
             current: None,
             cost: CostModel::new(),
+            lora: adapter.map(|(adapter, scale)| Lora { adapter, scale, applied: false }),
             hits: 0,
             misses: 0,
         })
+    }
+
+    /// Applies the adapter (if there is one) or takes it off. It is trained
+    /// for candidate scoring only (hybridnav-lora), so generation runs
+    /// without it; it adapts only the last layer's `ffn_down`, which no key
+    /// or value depends on, so the cached prefixes hold either way.
+    fn use_lora(&mut self, on: bool) -> Result<(), EngineError> {
+        let Some(l) = self.lora.as_mut() else { return Ok(()) };
+        if l.applied != on {
+            if on {
+                self.ctx.lora_adapter_set(&mut l.adapter, l.scale).map_err(|e| llama(format!("LoRA adapter: {e}")))?;
+            } else {
+                self.ctx.lora_adapter_remove(&mut l.adapter).map_err(|e| llama(format!("LoRA adapter: {e}")))?;
+            }
+            l.applied = on;
+        }
+        Ok(())
     }
 
     /// Renders the chat and splits it at the end of the user prefix.
@@ -470,6 +516,70 @@ impl LlamaEngine {
     }
 }
 
+/// What [`Engine::score`] evaluates for one request: the prompt's tokens as
+/// the engine splits them, and each candidate continuation's first token.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScoringTokens {
+    /// The rendered chat up to the end of the user prefix (its KV is cached).
+    pub rendered_prefix: String,
+    /// The rest of the rendered chat and the answer's prefill.
+    pub tail: Vec<LlamaToken>,
+    /// Each continuation's first token id, all different.
+    pub firsts: Vec<usize>,
+}
+
+impl LlamaEngine {
+    /// The tokens `score` evaluates for this request, and the first token of
+    /// each continuation — `None` when the joint tokenisation does not keep
+    /// the prompt's tokens intact or two continuations share a first token
+    /// (then the candidates cannot be ranked by one evaluation).
+    pub fn scoring_tokens(
+        &self,
+        prefix: &str,
+        tail: &str,
+        prefill: &str,
+        continuations: &[String],
+    ) -> Option<ScoringTokens> {
+        let (rp, rt) = self.render(prefix, tail);
+        let head = format!("{rt}{prefill}");
+        let tail_tokens = self.tokenize(&head, false);
+        let mut firsts: Vec<usize> = Vec::with_capacity(continuations.len());
+        for c in continuations {
+            let toks = self.tokenize(&format!("{head}{c}"), false);
+            if toks.len() <= tail_tokens.len() || toks[..tail_tokens.len()] != tail_tokens[..] {
+                return None;
+            }
+            let id = usize::try_from(toks[tail_tokens.len()].0).ok()?;
+            if firsts.contains(&id) {
+                return None;
+            }
+            firsts.push(id);
+        }
+        Some(ScoringTokens { rendered_prefix: rp, tail: tail_tokens, firsts })
+    }
+
+    /// The whole prompt of `s` as one token sequence: the rendered prefix's
+    /// tokens (with BOS) and then the tail's, tokenised apart as `score` does.
+    pub fn prompt_tokens(&self, s: &ScoringTokens) -> Vec<LlamaToken> {
+        let mut t = self.tokenize(&s.rendered_prefix, true);
+        t.extend_from_slice(&s.tail);
+        t
+    }
+
+    /// The model's logits after `tokens` (a whole prompt, evaluated from an
+    /// empty KV cache, with the adapter as `score` applies it), for checks of
+    /// what an adapter changes.
+    pub fn logits_after(&mut self, tokens: &[LlamaToken]) -> Result<Vec<f32>, EngineError> {
+        self.use_lora(true)?;
+        self.keep_current();
+        self.ctx.clear_kv_cache();
+        self.decode(tokens, 0, true, None)?;
+        let logits = self.ctx.get_logits_ith(-1).to_vec();
+        self.ctx.clear_kv_cache();
+        Ok(logits)
+    }
+}
+
 impl Engine for LlamaEngine {
     fn answer(
         &mut self,
@@ -480,6 +590,7 @@ impl Engine for LlamaEngine {
         deadline: Instant,
     ) -> Result<Generation, EngineError> {
         let started = Instant::now();
+        self.use_lora(false)?;
         let (rp, rt) = self.render(prefix, tail);
         let tail_tokens = self.tokenize(&format!("{rt}{prefill}"), false);
         let (n_prefix, reused, cached) =
@@ -536,23 +647,12 @@ impl Engine for LlamaEngine {
         deadline: Instant,
     ) -> Result<Option<Scored>, EngineError> {
         let started = Instant::now();
-        let (rp, rt) = self.render(prefix, tail);
-        let head = format!("{rt}{prefill}");
-        let tail_tokens = self.tokenize(&head, false);
-        // Each candidate's first token, where the joint tokenisation keeps the
-        // prompt's tokens intact and the first tokens all differ.
-        let mut firsts: Vec<usize> = Vec::with_capacity(continuations.len());
-        for c in continuations {
-            let toks = self.tokenize(&format!("{head}{c}"), false);
-            if toks.len() <= tail_tokens.len() || toks[..tail_tokens.len()] != tail_tokens[..] {
-                return Ok(None);
-            }
-            let id = usize::try_from(toks[tail_tokens.len()].0).map_err(llama)?;
-            if firsts.contains(&id) {
-                return Ok(None);
-            }
-            firsts.push(id);
-        }
+        self.use_lora(true)?;
+        let Some(ScoringTokens { rendered_prefix: rp, tail: tail_tokens, firsts }) =
+            self.scoring_tokens(prefix, tail, prefill, continuations)
+        else {
+            return Ok(None);
+        };
         let (n_prefix, reused, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
         // A batch is not interrupted: a ranking that finished after the deadline
         // is too late to be the model's answer (the rules' is used instead).
@@ -607,7 +707,7 @@ mod tests {
         LlamaEngine::load(
             &model,
             hybridnav_advice::SYSTEM_PROMPT,
-            EngineConfig { threads: 2, context: 2048, max_tokens: 48 },
+            EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None },
         )
         .unwrap()
     }

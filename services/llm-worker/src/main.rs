@@ -18,24 +18,21 @@
 //! `llm-worker tokens` prints the token counts of every prompt template with the
 //! configured model; `llm-worker bench` measures advice latency (HDR histogram).
 
-mod engine;
-mod worker;
-
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use engine::{Engine, EngineConfig, LlamaEngine};
 use hybridnav_advice::{SYSTEM_PROMPT, prefixes, samples};
 use hybridnav_bus::{Bus, BusAdvice, FallbackReason, PromptHeader, PromptRequest, Publisher, topic};
 use hybridnav_config::{Config, LlmConfig};
 use hybridnav_protocol::{Policy, Situation};
 use hybridnav_service::{Health, Shutdown, init_logging, load_config, rss_kb, state};
 use iceoryx2::prelude::CallbackProgression;
+use llm_worker::engine::{Engine, EngineConfig, LlamaEngine};
+use llm_worker::worker::{self, Decision, Job, Queue, decide};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tracing::{debug, error, info, warn};
-use worker::{Decision, Job, Queue, decide};
 
 /// Command line.
 #[derive(Parser, Debug)]
@@ -162,7 +159,12 @@ impl Stats {
 }
 
 fn engine_config(cfg: &LlmConfig) -> EngineConfig {
-    EngineConfig { threads: cfg.threads, context: cfg.context, max_tokens: cfg.max_tokens }
+    EngineConfig {
+        threads: cfg.threads,
+        context: cfg.context,
+        max_tokens: cfg.max_tokens,
+        lora: (!cfg.lora.is_empty()).then(|| (PathBuf::from(&cfg.lora), cfg.lora_scale)),
+    }
 }
 
 /// Loads the model, or explains in the log why the fallback will answer.

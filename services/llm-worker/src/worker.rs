@@ -264,6 +264,16 @@ fn engine_failed(t: &Trigger, cfg: &LlmConfig, round: u8, advice_id: u32, e: &En
     fallback_decision(t, cfg, round, advice_id, reason)
 }
 
+/// The candidate answers the model is scored on for `t` — those that pass
+/// validation — and each one's continuation after `prefill`; `None` when
+/// there are none or one does not start with the prefill.
+pub fn scoring_candidates(t: &Trigger, prefill: &str) -> Option<(Vec<Answer>, Vec<String>)> {
+    let cands: Vec<Answer> = candidates(t).into_iter().filter(|a| parse(t, &a.text()).is_ok()).collect();
+    let conts: Vec<String> =
+        cands.iter().map(|a| a.text().strip_prefix(prefill).map(str::to_string)).collect::<Option<_>>()?;
+    (!conts.is_empty()).then_some((cands, conts))
+}
+
 /// The model's choice among the candidate answers that pass validation, by
 /// its probabilities after one evaluation of the prompt; the rules answer
 /// when its margin is below the situation's threshold. `None` when the
@@ -276,12 +286,7 @@ fn score_choice(
     cfg: &LlmConfig,
     advice_id: u32,
 ) -> Option<Decision> {
-    let cands: Vec<Answer> = candidates(t).into_iter().filter(|a| parse(t, &a.text()).is_ok()).collect();
-    let conts: Vec<String> =
-        cands.iter().map(|a| a.text().strip_prefix(req.prefill.as_str()).map(str::to_string)).collect::<Option<_>>()?;
-    if conts.is_empty() {
-        return None;
-    }
+    let (cands, conts) = scoring_candidates(t, &req.prefill)?;
     let sc = match engine.score(req.prefix(), req.tail(), &req.prefill, &conts, deadline) {
         Ok(Some(sc)) => sc,
         Ok(None) => return None,

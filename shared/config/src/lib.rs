@@ -182,6 +182,12 @@ pub struct LlmConfig {
     /// Calibrated on training maps (docs/experiment.md). Default: empty (the
     /// model's answer is always used).
     pub min_margin: std::collections::BTreeMap<String, f32>,
+    /// A LoRA adapter (GGUF, `make lora`: docs/lora.md) applied to the model
+    /// at `lora_scale`. Default empty: none.
+    pub lora: String,
+    /// The adapter's scale (llama.cpp multiplies it by the adapter's
+    /// alpha / rank). Default 1.0.
+    pub lora_scale: f32,
 }
 
 /// The rule-based advisor's AdaptiveSpeed answers at high, medium and low
@@ -232,6 +238,8 @@ impl Default for LlmConfig {
             rules_speed: DEFAULT_RULES_SPEED,
             choice: Choice::Score,
             min_margin: std::collections::BTreeMap::new(),
+            lora: String::new(),
+            lora_scale: 1.0,
         }
     }
 }
@@ -530,6 +538,10 @@ impl Config {
         for v in self.llm.rules_speed {
             check(v.is_finite() && v > 0.0 && v <= 1.0, "llm.rules_speed", || format!("must be in (0, 1], got {v}"))?;
         }
+        let ls = self.llm.lora_scale;
+        check(ls.is_finite() && (0.0..=16.0).contains(&ls), "llm.lora_scale", || {
+            format!("must be in [0, 16], got {ls}")
+        })?;
         range("feedback.max_correction_rounds", self.feedback.max_correction_rounds, 0, 8)?;
         range("feedback.report_every_s", self.feedback.report_every_s, 1, 3_600)?;
         range("feedback.outcome_timeout_ms", self.feedback.outcome_timeout_ms, 100, 600_000)?;
