@@ -10,7 +10,7 @@ export CARGO_TERM_COLOR ?= never
 # Where cargo puts the binaries (CARGO_TARGET_DIR when set).
 BIN := $(or $(CARGO_TARGET_DIR),target)/debug
 
-.PHONY: help deps model build test lint fmt demo bench bench-llm soak firmware firmware-qemu flash pi pi-emulated experiment experiment-quick train-dqn readme-check clean
+.PHONY: help deps model build test lint fmt demo bench bench-llm soak firmware firmware-qemu flash pi pi-emulated experiment experiment-quick train-dqn lora readme-check clean
 
 help:
 	@echo "make demo           simulated robot + real services + local LLM, report in out/demo/"
@@ -23,6 +23,7 @@ help:
 	@echo "make experiment     the paper's experiment, full profile (docs/results/; under 2 h on 2 cores)"
 	@echo "make experiment-quick  its smoke profile (a minute)"
 	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=2000)"
+	@echo "make lora           distil oracle-labelled decisions into a LoRA adapter for the model, out/lora/ (LORA_EPISODES=40; docs/lora.md)"
 	@echo "make flash          flash a NUCLEO-WB55 and show its defmt log (probe-rs; needs the board)"
 	@echo "make pi             cross-build the Pi 5's release binaries (aarch64, Cortex-A76) and the .deb into target/pi/"
 	@echo "make pi-emulated    after make pi: the aarch64 services under qemu-aarch64 replay a capture (~15 min), out/pi-emulated/"
@@ -66,6 +67,11 @@ experiment-quick: deps model build
 EPISODES ?= 2000
 train-dqn: deps build
 	$(BIN)/loadgen train-dqn --episodes $(EPISODES) --out out/dqn/dqn-trained.bin
+
+# Step 8 of the advice issue: the adapter, out/lora/adapter.gguf (docs/lora.md).
+LORA_EPISODES ?= 40
+lora: deps model build
+	BIN=$(BIN) LORA_EPISODES=$(LORA_EPISODES) scripts/lora.sh
 
 readme-check:
 	scripts/check-readme-commands.sh

@@ -50,6 +50,7 @@ step "make experiment (quick)" make experiment-quick
 step "make train-dqn (quick)" make train-dqn EPISODES=20
 step "make soak (quick)" make soak SOAK_MINUTES=0.3
 step "make bench-llm (quick)" make bench-llm BENCH_LLM_REQUESTS=2
+step "make lora (quick)" make lora LORA_EPISODES=2
 left=$(git status --porcelain --untracked-files=all)
 if [ -n "$left" ]; then
   echo "untracked or changed files left in the tree:" >&2

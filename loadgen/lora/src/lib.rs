@@ -47,13 +47,20 @@ pub fn featurise(
     let all: Vec<i32> = engine.prompt_tokens(&st).iter().map(|t| t.0).collect();
     let (prefix, tail) = all.split_at(all.len() - st.tail.len());
     let act = probe.run(prefix, tail)?;
-    let ex = Example {
-        ffn_down_in: act.ffn_down_in.clone(),
-        residual: act.residual.clone(),
-        ids: st.firsts.iter().map(|&i| i as u32).collect(),
+    let ids = st.firsts.iter().map(|&i| i as u32).collect();
+    Ok(Some((example(l, act.ffn_down_in.clone(), act.residual.clone(), ids), act)))
+}
+
+/// The training example of `l` from its features: the activations and the
+/// candidates' first tokens, with the oracle's verdict on each candidate.
+pub fn example(l: &Labelled, ffn_down_in: Vec<f32>, residual: Vec<f32>, ids: Vec<u32>) -> Example {
+    Example {
+        ffn_down_in,
+        residual,
+        ids,
         acceptable: (0..l.scores.len()).map(|i| l.acceptable(i)).collect(),
-    };
-    Ok(Some((ex, act)))
+        regret: (0..l.scores.len()).map(|i| l.regret(i)).collect(),
+    }
 }
 
 /// How often one advisor's choices were acceptable, and their mean regret.

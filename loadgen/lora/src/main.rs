@@ -7,8 +7,9 @@ use clap::Parser;
 use hybridnav_advice::SYSTEM_PROMPT;
 use hybridnav_lora::data::{Labelled, ReadCounts, read};
 use hybridnav_lora::train::{Batch, Example, TrainConfig, train};
-use hybridnav_lora::{adapter, evaluate, featurise, head::Head, probe::Probe};
+use hybridnav_lora::{adapter, evaluate, example, featurise, head::Head, probe::Probe};
 use llm_worker::engine::{EngineConfig, LlamaEngine};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 #[derive(Parser, Debug)]
@@ -38,16 +39,16 @@ struct Args {
     )]
     situations: Vec<String>,
     /// LoRA rank.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 4)]
     rank: usize,
     /// LoRA alpha.
     #[arg(long, default_value_t = 8.0)]
     alpha: f32,
     /// Full-batch AdamW steps.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 600)]
     steps: usize,
     /// Learning rate.
-    #[arg(long, default_value_t = 2e-3)]
+    #[arg(long, default_value_t = 5e-3)]
     lr: f64,
     /// Weight decay.
     #[arg(long, default_value_t = 0.01)]
@@ -58,6 +59,53 @@ struct Args {
     /// llama.cpp threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
+    /// Features of prompts evaluated before (by prompt text and model), so
+    /// that a re-run evaluates only new prompts; "" for none.
+    #[arg(long, default_value = "out/lora/features.json")]
+    cache: String,
+}
+
+/// What the model gave for one prompt: its activations and the candidates'
+/// first tokens, or `None` where the worker cannot rank them by those.
+type Features = Option<(Vec<f32>, Vec<f32>, Vec<u32>)>;
+
+/// Features by prompt, for one model file.
+#[derive(serde::Serialize, serde::Deserialize, Default)]
+struct Cache {
+    model: String,
+    features: HashMap<String, Features>,
+}
+
+impl Cache {
+    /// The model's identity: its path and size.
+    fn model_id(model: &Path) -> String {
+        format!("{} {}", model.display(), std::fs::metadata(model).map(|m| m.len()).unwrap_or(0))
+    }
+
+    /// The cache at `path` if it is for `model`, else an empty one.
+    fn load(path: &str, model: &Path) -> Cache {
+        let id = Cache::model_id(model);
+        let c = (!path.is_empty())
+            .then(|| std::fs::read(path).ok())
+            .flatten()
+            .and_then(|b| serde_json::from_slice::<Cache>(&b).ok())
+            .filter(|c| c.model == id);
+        c.unwrap_or(Cache { model: id, features: HashMap::new() })
+    }
+
+    fn key(l: &Labelled) -> String {
+        [l.prefix.as_str(), &l.tail, &l.prefill, &l.continuations.join("\u{1}")].join("\u{2}")
+    }
+
+    fn save(&self, path: &str) -> anyhow::Result<()> {
+        if path.is_empty() {
+            return Ok(());
+        }
+        if let Some(d) = Path::new(path).parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+        }
+        std::fs::write(path, serde_json::to_vec(self)?).with_context(|| format!("cannot write {path}"))
+    }
 }
 
 /// The labelled decisions of `files`.
@@ -73,22 +121,36 @@ fn read_all(files: &[PathBuf], situations: &[String]) -> anyhow::Result<(Vec<Lab
     Ok((out, counts))
 }
 
-/// The examples of `labelled` (those the worker can rank by first tokens).
+/// The examples of `labelled` (those the worker can rank by first tokens),
+/// from the cache where it has them.
 fn featurise_all(
     engine: &LlamaEngine,
     probe: &mut Probe,
+    cache: &mut Cache,
     labelled: Vec<Labelled>,
     what: &str,
 ) -> anyhow::Result<(Vec<Labelled>, Vec<Example>)> {
     let (mut kept, mut examples) = (Vec::new(), Vec::new());
-    let n = labelled.len();
-    for (i, l) in labelled.into_iter().enumerate() {
-        if let Some((ex, _)) = featurise(engine, probe, &l).context("llama.cpp evaluation")? {
+    let (n, mut evaluated) = (labelled.len(), 0);
+    for l in labelled {
+        let key = Cache::key(&l);
+        let f = match cache.features.get(&key) {
+            Some(f) => f.clone(),
+            None => {
+                let f = featurise(engine, probe, &l)
+                    .context("llama.cpp evaluation")?
+                    .map(|(ex, _)| (ex.ffn_down_in, ex.residual, ex.ids));
+                cache.features.insert(key, f.clone());
+                evaluated += 1;
+                if evaluated % 200 == 0 {
+                    eprintln!("lora: {what}: {evaluated} prompts evaluated ({n} decisions)");
+                }
+                f
+            }
+        };
+        if let Some((ffn_down_in, residual, ids)) = f {
+            examples.push(example(&l, ffn_down_in, residual, ids));
             kept.push(l);
-            examples.push(ex);
-        }
-        if (i + 1) % 200 == 0 {
-            eprintln!("lora: {what}: {} of {n} prompts evaluated", i + 1);
         }
     }
     Ok((kept, examples))
@@ -109,8 +171,10 @@ fn main() -> anyhow::Result<()> {
     let engine = LlamaEngine::load(&a.model, SYSTEM_PROMPT, cfg).context("loading the model")?;
     let mut probe = Probe::load(&a.model, 2048, a.threads).context("loading the model's probe")?;
     let head = Head::load(&a.model).context("reading the model's output head")?;
-    let (train_l, train_ex) = featurise_all(&engine, &mut probe, train_l, "training")?;
-    let (val_l, val_ex) = featurise_all(&engine, &mut probe, val_l, "validation")?;
+    let mut cache = Cache::load(&a.cache, &a.model);
+    let (train_l, train_ex) = featurise_all(&engine, &mut probe, &mut cache, train_l, "training")?;
+    let (val_l, val_ex) = featurise_all(&engine, &mut probe, &mut cache, val_l, "validation")?;
+    cache.save(&a.cache)?;
     let (tb, vb) = (Batch::new(&head, &train_ex)?, Batch::new(&head, &val_ex)?);
     let tc = TrainConfig {
         rank: a.rank,

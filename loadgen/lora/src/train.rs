@@ -3,10 +3,13 @@
 //! At the last prompt position the adapter adds `(alpha / rank) · B (A x)` to
 //! the residual stream, where `x` is `ffn_down`'s input there; the output
 //! norm and the tied embeddings then give each candidate's logit
-//! ([`Head::logits`]). The worker ranks candidates by those logits, so the
-//! loss is the one that choice needs: minus the log of the probability, among
-//! the candidates, of picking an acceptable one (within the oracle's
-//! tolerance of the best). `B` starts at zero, so step 0 is the base model.
+//! ([`Head::logits`]). The worker ranks candidates by those logits; the loss
+//! is the **expected regret** of a choice drawn from their softmax among the
+//! candidates (the oracle's best score minus the chosen one's). Regret, not
+//! "was it acceptable": at a high-risk trigger one wrong answer costs ~1 and
+//! another ~14 (a collision), and a loss that only counts acceptable answers
+//! trades the first for the second. `B` starts at zero, so step 0 is the base
+//! model.
 //!
 //! The last layer's `ffn_down` writes nothing the KV cache holds (keys and
 //! values of every layer are computed from that layer's input), so the
@@ -28,6 +31,8 @@ pub struct Example {
     pub ids: Vec<u32>,
     /// Which candidates are acceptable.
     pub acceptable: Vec<bool>,
+    /// Each candidate's regret (oracle score units).
+    pub regret: Vec<f32>,
 }
 
 /// The adapter's weights: `a` is `(rank, n_ff)`, `b` is `(n_embd, rank)`.
@@ -56,7 +61,7 @@ pub struct Batch {
     residual: Tensor,
     rows: Tensor,
     valid: Tensor,
-    acceptable: Tensor,
+    regret: Tensor,
     /// Candidates per example, before padding.
     sizes: Vec<usize>,
 }
@@ -70,16 +75,16 @@ impl Batch {
         if n == 0 {
             let z = Tensor::zeros((0, 1), DType::F32, &dev)?;
             let rows = Tensor::zeros((0, 1, 1), DType::F32, &dev)?;
-            let (x, residual, valid, acceptable) = (z.clone(), z.clone(), z.clone(), z);
-            return Ok(Batch { x, residual, rows, valid, acceptable, sizes: Vec::new() });
+            let (x, residual, valid, regret) = (z.clone(), z.clone(), z.clone(), z);
+            return Ok(Batch { x, residual, rows, valid, regret, sizes: Vec::new() });
         }
         let k = examples.iter().map(|e| e.ids.len()).max().unwrap_or(1).max(1);
-        let (mut ids, mut valid, mut acc) = (Vec::with_capacity(n * k), Vec::new(), Vec::new());
+        let (mut ids, mut valid, mut regret) = (Vec::with_capacity(n * k), Vec::new(), Vec::new());
         for e in examples {
             for j in 0..k {
                 ids.push(e.ids.get(j).or(e.ids.first()).copied().unwrap_or(0));
                 valid.push(if j < e.ids.len() { 1f32 } else { 0.0 });
-                acc.push(if e.acceptable.get(j).copied().unwrap_or(false) { 1f32 } else { 0.0 });
+                regret.push(e.regret.get(j).copied().filter(|r| r.is_finite()).unwrap_or(0.0));
             }
         }
         let stack = |f: fn(&Example) -> &Vec<f32>| -> candle_core::Result<Tensor> {
@@ -92,7 +97,7 @@ impl Batch {
             residual: stack(|e| &e.residual)?,
             rows: head.rows(&ids)?,
             valid: Tensor::from_vec(valid, (n, k), &dev)?,
-            acceptable: Tensor::from_vec(acc, (n, k), &dev)?,
+            regret: Tensor::from_vec(regret, (n, k), &dev)?,
             sizes: examples.iter().map(|e| e.ids.len()).collect(),
         })
     }
@@ -115,13 +120,13 @@ impl Batch {
         head.logits(&residual, &self.rows)
     }
 
-    /// Mean of −log P(an acceptable candidate) under `adapter` (or the base model).
+    /// The mean expected regret of a choice drawn from the candidates'
+    /// softmax under `adapter` (or the base model).
     pub fn loss(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<Tensor> {
-        let l = self.logits(head, adapter)?;
-        // log Σ over a 0/1 mask: masked-out entries pushed to -1e4.
-        let lse =
-            |mask: &Tensor| -> candle_core::Result<Tensor> { (&l + ((mask - 1.0)? * 1e4)?)?.log_sum_exp(D::Minus1) };
-        (lse(&self.valid)? - lse(&self.acceptable)?)?.mean_all()
+        // Padding pushed to -1e4: no probability.
+        let l = (self.logits(head, adapter)? + ((&self.valid - 1.0)? * 1e4)?)?;
+        let p = l.broadcast_sub(&l.log_sum_exp(D::Minus1)?.unsqueeze(1)?)?.exp()?;
+        (p * &self.regret)?.sum(D::Minus1)?.mean_all()
     }
 
     /// The candidate each example's argmax picks and its logit margin over
@@ -164,7 +169,7 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { rank: 8, alpha: 8.0, steps: 300, lr: 2e-3, weight_decay: 0.01, seed: 1 }
+        Self { rank: 4, alpha: 8.0, steps: 600, lr: 5e-3, weight_decay: 0.01, seed: 1 }
     }
 }
 
@@ -251,7 +256,9 @@ mod tests {
                 let x: Vec<f32> = (0..16).map(|_| rng.rand_float() * 2.0 - 1.0).collect();
                 let residual: Vec<f32> = (0..8).map(|_| rng.rand_float() * 2.0 - 1.0).collect();
                 let up = x[0] > 0.0;
-                Example { ffn_down_in: x, residual, ids: vec![1, 2, 3], acceptable: vec![false, up, !up] }
+                let acceptable = vec![false, up, !up];
+                let regret = acceptable.iter().map(|a| if *a { 0.0 } else { 1.0 }).collect();
+                Example { ffn_down_in: x, residual, ids: vec![1, 2, 3], acceptable, regret }
             })
             .collect()
     }
@@ -284,10 +291,11 @@ mod tests {
         let mut ex = examples(2, 4);
         ex[0].ids = vec![4];
         ex[0].acceptable = vec![true];
+        ex[0].regret = vec![0.0];
         let b = Batch::new(&h, &ex).unwrap();
         let c = b.choices(&h, None).unwrap();
         assert_eq!(c[0], (0, f32::INFINITY), "one candidate: chosen, margin infinite");
-        // Its loss is zero: the one candidate is acceptable.
+        // Its loss is zero: the one candidate has no regret, padding no weight.
         let one = Batch::new(&h, &ex[..1]).unwrap();
         assert!(one.loss(&h, None).unwrap().to_scalar::<f32>().unwrap().abs() < 1e-6);
     }

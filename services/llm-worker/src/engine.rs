@@ -138,6 +138,9 @@ pub trait Engine {
         continuations: &[String],
         deadline: Instant,
     ) -> Result<Option<Scored>, EngineError>;
+    /// Whether the next `score`s use the LoRA adapter, when one is loaded
+    /// (it is trained for some situations only). Default: they do.
+    fn adapt(&mut self, _on: bool) {}
     /// Computes and keeps the KV state of a prefix ahead of time.
     fn warm(&mut self, prefix: &str) -> Result<(), EngineError>;
     /// Whether a prefix's KV state is kept.
@@ -183,6 +186,8 @@ pub struct LlamaEngine {
     current: Option<Current>,
     cost: CostModel,
     lora: Option<Lora>,
+    /// Whether `score` applies the adapter ([`Engine::adapt`]).
+    adapt: bool,
     /// Prefix lookups that found a kept state.
     pub hits: u64,
     /// Prefix lookups that had to evaluate the prefix.
@@ -332,6 +337,7 @@ impl LlamaEngine {
             current: None,
             cost: CostModel::new(),
             lora: adapter.map(|(adapter, scale)| Lora { adapter, scale, applied: false }),
+            adapt: true,
             hits: 0,
             misses: 0,
         })
@@ -570,7 +576,7 @@ impl LlamaEngine {
     /// empty KV cache, with the adapter as `score` applies it), for checks of
     /// what an adapter changes.
     pub fn logits_after(&mut self, tokens: &[LlamaToken]) -> Result<Vec<f32>, EngineError> {
-        self.use_lora(true)?;
+        self.use_lora(self.adapt)?;
         self.keep_current();
         self.ctx.clear_kv_cache();
         self.decode(tokens, 0, true, None)?;
@@ -647,7 +653,7 @@ impl Engine for LlamaEngine {
         deadline: Instant,
     ) -> Result<Option<Scored>, EngineError> {
         let started = Instant::now();
-        self.use_lora(true)?;
+        self.use_lora(self.adapt)?;
         let Some(ScoringTokens { rendered_prefix: rp, tail: tail_tokens, firsts }) =
             self.scoring_tokens(prefix, tail, prefill, continuations)
         else {
@@ -667,6 +673,10 @@ impl Engine for LlamaEngine {
             cached_tokens: (if cached { n_prefix } else { 0 }) + reused,
             elapsed: started.elapsed(),
         }))
+    }
+
+    fn adapt(&mut self, on: bool) {
+        self.adapt = on;
     }
 
     fn warm(&mut self, prefix: &str) -> Result<(), EngineError> {

@@ -176,7 +176,7 @@ fn load_engine(cfg: &LlmConfig) -> Option<LlamaEngine> {
     let started = Instant::now();
     match LlamaEngine::load(Path::new(&cfg.model), SYSTEM_PROMPT, engine_config(cfg)) {
         Ok(e) => {
-            info!(model = %cfg.model, ms = started.elapsed().as_millis() as u64, "model loaded");
+            info!(model = %cfg.model, lora = %cfg.lora, ms = started.elapsed().as_millis() as u64, "model loaded");
             Some(e)
         }
         Err(e) => {

@@ -287,6 +287,7 @@ fn score_choice(
     advice_id: u32,
 ) -> Option<Decision> {
     let (cands, conts) = scoring_candidates(t, &req.prefill)?;
+    engine.adapt(cfg.lora_applies(t.situation()));
     let sc = match engine.score(req.prefix(), req.tail(), &req.prefill, &conts, deadline) {
         Ok(Some(sc)) => sc,
         Ok(None) => return None,
@@ -330,6 +331,8 @@ mod tests {
         calls: usize,
         /// Log-probabilities of the candidates, for `score`; `None`: cannot score.
         scores: Option<Vec<f32>>,
+        /// What each `adapt` call asked.
+        adapted: Vec<bool>,
     }
 
     impl Engine for Scripted {
@@ -370,6 +373,9 @@ mod tests {
                 elapsed: Duration::from_millis(1),
             }))
         }
+        fn adapt(&mut self, on: bool) {
+            self.adapted.push(on);
+        }
         fn warm(&mut self, _: &str) -> Result<(), EngineError> {
             Ok(())
         }
@@ -404,7 +410,7 @@ mod tests {
 
     #[test]
     fn the_model_answers_when_valid_and_in_time() {
-        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None };
+        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
         let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, 500), &cfg(0), 1).unwrap();
         assert_eq!(d.reason, FallbackReason::None);
         assert_eq!(d.advice.source, AdviceSource::Llm);
@@ -419,7 +425,8 @@ mod tests {
         let mut req = request(Situation::HighRiskAvoidance, 0, 500);
         req.prefill = "{\"action\":\"".into();
         // Front close: the valid candidates are left, right, stop.
-        let mut e = Scripted { reply: Err("unused"), calls: 0, scores: Some(vec![-3.0, -0.5, -2.0]) };
+        let mut e =
+            Scripted { reply: Err("unused"), calls: 0, scores: Some(vec![-3.0, -0.5, -2.0]), adapted: Vec::new() };
         let mut c = cfg(0);
         c.choice = Choice::Score;
         let d = decide(Some(&mut e), &req, &c, 1).unwrap();
@@ -433,30 +440,45 @@ mod tests {
         assert_eq!(d.advice.actions.as_slice(), &[Action::Left]);
         assert_eq!(d.rejected.as_deref(), Some(r#"{"action":"right"}"#));
         // An engine that cannot tell the candidates apart generates instead.
-        let mut e = Scripted { reply: Ok(r#"{"action":"stop"}"#.into()), calls: 0, scores: None };
+        let mut e = Scripted { reply: Ok(r#"{"action":"stop"}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
         let d = decide(Some(&mut e), &req, &c, 3).unwrap();
         assert_eq!((d.advice.actions.as_slice(), d.margin), (&[Action::Stop][..], None));
         assert_eq!(e.calls, 2, "score, then answer");
     }
 
     #[test]
+    fn the_adapter_is_asked_for_only_where_it_was_trained() {
+        let mut c = cfg(0);
+        c.choice = Choice::Score;
+        c.lora_situations = vec!["high_risk_avoidance".into()];
+        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
+        for s in [Situation::HighRiskAvoidance, Situation::NavigationOptimization] {
+            let mut req = request(s, 0, 500);
+            req.prefill = "{\"action\":\"".into();
+            decide(Some(&mut e), &req, &c, 1).unwrap();
+        }
+        assert_eq!(e.adapted, [true, false]);
+    }
+
+    #[test]
     fn every_failure_is_answered_by_the_fallback_with_its_reason() {
         let req = request(Situation::HighRiskAvoidance, 0, 500);
         // Unsafe answer (front is close): rejected by validation.
-        let mut e = Scripted { reply: Ok(r#"{"action":"forward"}"#.into()), calls: 0, scores: None };
+        let mut e =
+            Scripted { reply: Ok(r#"{"action":"forward"}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
         let d = decide(Some(&mut e), &req, &cfg(0), 1).unwrap();
         assert_eq!((d.reason, d.advice.source), (FallbackReason::Invalid, AdviceSource::Fallback));
         assert_eq!(d.rejected.as_deref(), Some(r#"{"action":"forward"}"#));
-        let mut e = Scripted { reply: Err("deadline"), calls: 0, scores: None };
+        let mut e = Scripted { reply: Err("deadline"), calls: 0, scores: None, adapted: Vec::new() };
         assert_eq!(decide(Some(&mut e), &req, &cfg(0), 1).unwrap().reason, FallbackReason::Deadline);
-        let mut e = Scripted { reply: Err("boom"), calls: 0, scores: None };
+        let mut e = Scripted { reply: Err("boom"), calls: 0, scores: None, adapted: Vec::new() };
         assert_eq!(decide(Some(&mut e), &req, &cfg(0), 1).unwrap().reason, FallbackReason::ModelError);
         assert_eq!(decide(None, &req, &cfg(0), 1).unwrap().reason, FallbackReason::NoModel);
     }
 
     #[test]
     fn an_expired_request_never_reaches_the_model() {
-        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None };
+        let mut e = Scripted { reply: Ok(r#"{"action":"left"}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
         let d = decide(Some(&mut e), &request(Situation::HighRiskAvoidance, 0, -1), &cfg(0), 1).unwrap();
         assert_eq!(d.reason, FallbackReason::Expired);
         // The margin counts: 100 ms left, 200 ms margin.

@@ -188,6 +188,11 @@ pub struct LlmConfig {
     /// The adapter's scale (llama.cpp multiplies it by the adapter's
     /// alpha / rank). Default 1.0.
     pub lora_scale: f32,
+    /// Situations (snake_case) whose candidate scoring uses the adapter —
+    /// those it was trained on; the others are scored by the base model.
+    /// Default: what `lora` distils by default, `high_risk_avoidance`,
+    /// `deadlock_resolution`, `navigation_optimization`.
+    pub lora_situations: Vec<String>,
 }
 
 /// The rule-based advisor's AdaptiveSpeed answers at high, medium and low
@@ -216,6 +221,11 @@ impl LlmConfig {
         self.anytime.iter().any(|s| s == situation.name())
     }
 
+    /// Whether `situation`'s candidate scoring uses the LoRA adapter (when one is loaded).
+    pub fn lora_applies(&self, situation: hybridnav_protocol::Situation) -> bool {
+        self.lora_situations.iter().any(|s| s == situation.name())
+    }
+
     /// The margin threshold of `situation`, if one is set.
     pub fn margin_for(&self, situation: hybridnav_protocol::Situation) -> Option<f32> {
         self.min_margin.get(situation.name()).copied()
@@ -240,6 +250,9 @@ impl Default for LlmConfig {
             min_margin: std::collections::BTreeMap::new(),
             lora: String::new(),
             lora_scale: 1.0,
+            lora_situations: ["high_risk_avoidance", "deadlock_resolution", "navigation_optimization"]
+                .map(String::from)
+                .to_vec(),
         }
     }
 }
@@ -529,6 +542,9 @@ impl Config {
         let known = |n: &str| hybridnav_protocol::Situation::ALL.iter().any(|s| s.name() == n);
         for n in &self.llm.anytime {
             check(known(n), "llm.anytime", || format!("unknown situation {n:?}"))?;
+        }
+        for n in &self.llm.lora_situations {
+            check(known(n), "llm.lora_situations", || format!("unknown situation {n:?}"))?;
         }
         for (n, m) in &self.llm.min_margin {
             check(known(n), "llm.min_margin", || format!("unknown situation {n:?}"))?;
