@@ -214,16 +214,15 @@ impl ServiceSet {
             .map_err(io(format!("open {}", self.log_path.display())))?;
         let err = log.try_clone().map_err(io("clone log"))?;
         let exe = self.bin_dir.join("hybridnav");
-        let child = Command::new(&exe)
-            .arg("--config")
+        let mut cmd = Command::new(&exe);
+        cmd.arg("--config")
             .arg(&self.config_path)
             .args(["up", "--port", &self.port])
             .args(&self.up_args)
             .stdin(Stdio::null())
             .stdout(log)
-            .stderr(err)
-            .spawn()
-            .map_err(io(format!("start {}", exe.display())))?;
+            .stderr(err);
+        let child = dies_with_this_thread(&mut cmd).spawn().map_err(io(format!("start {}", exe.display())))?;
         self.child = Some(child);
         Ok(())
     }
@@ -294,6 +293,30 @@ impl ServiceSet {
     /// The log so far.
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.log_path).unwrap_or_default()
+    }
+}
+
+/// Makes the process `cmd` starts receive SIGTERM when the thread that
+/// starts it ends (`PR_SET_PDEATHSIG`), so that a loadgen killed before its
+/// `Drop` runs leaves no service set behind. One did, once: its supervisor
+/// kept restarting a serial-ingress that reopened its old pty path, which the
+/// kernel gave to the next run, and took that run's link away from its own
+/// services. The thread, not the process: a `ServiceSet` is started and
+/// dropped by the thread that owns it.
+fn dies_with_this_thread(cmd: &mut Command) -> &mut Command {
+    use std::os::unix::process::CommandExt;
+    let parent = nix::unistd::getpid();
+    // SAFETY: between fork and exec the closure makes two system calls
+    // (prctl, getppid), both async-signal-safe, and allocates nothing.
+    unsafe {
+        cmd.pre_exec(move || {
+            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+            // The parent may have died before the call: then no signal comes.
+            if nix::unistd::getppid() != parent {
+                return Err(std::io::Error::other("the parent exited before the child started"));
+            }
+            Ok(())
+        })
     }
 }
 
@@ -465,5 +488,38 @@ impl Monitor {
             }
         }
         Ok(false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::process::ExitStatusExt;
+
+    /// What PR_SET_PDEATHSIG promises, on a `sleep` started from a thread
+    /// that ends at once: the process gets SIGTERM (bounded wait, so a
+    /// missing signal fails the test instead of hanging it).
+    #[test]
+    fn a_started_process_ends_with_the_thread_that_started_it() {
+        let mut child = std::thread::spawn(|| {
+            let mut c = Command::new("sleep");
+            c.arg("30");
+            dies_with_this_thread(&mut c).spawn().unwrap()
+        })
+        .join()
+        .unwrap();
+        let end = Instant::now() + Duration::from_secs(10);
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break Some(s);
+            }
+            if Instant::now() > end {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let _ = child.kill();
+        let _ = child.wait();
+        assert_eq!(status.and_then(|s| s.signal()), Some(Signal::SIGTERM as i32), "{status:?}");
     }
 }
