@@ -11,7 +11,9 @@
 #    (out/lora/report.json: the held-out map's acceptable share and regret,
 #    base model vs adapted vs rules, per situation).
 #
-# Deterministic for a given commit (fixed seeds); LORA_EPISODES (40) measured
+# The decisions are deterministic for a given commit (fixed seeds, rules only);
+# the training is not bit for bit (candle's threaded sums: held-out regret
+# 1.02–1.03 between re-runs on the same features). LORA_EPISODES (40) measured
 # episodes per map, scenario and method. Runs alone: ~15 min on two cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -33,22 +33,22 @@ use llm_worker::engine::LlamaEngine;
 use probe::{Activations, Probe, ProbeError};
 use train::Example;
 
-/// The tokens of `l` as the worker evaluates them, and the activations and
-/// example they give; `Ok(None)` when the worker could not rank its
+/// `l`'s prompt evaluated as the worker evaluates it: each candidate's first
+/// token and the activations at the last position ([`example`] makes the
+/// training example of them); `Ok(None)` when the worker could not rank its
 /// candidates by their first tokens (it would generate instead).
 pub fn featurise(
     engine: &LlamaEngine,
     probe: &mut Probe,
     l: &Labelled,
-) -> Result<Option<(Example, Activations)>, ProbeError> {
+) -> Result<Option<(Vec<u32>, Activations)>, ProbeError> {
     let Some(st) = engine.scoring_tokens(&l.prefix, &l.tail, &l.prefill, &l.continuations) else {
         return Ok(None);
     };
     let all: Vec<i32> = engine.prompt_tokens(&st).iter().map(|t| t.0).collect();
     let (prefix, tail) = all.split_at(all.len() - st.tail.len());
     let act = probe.run(prefix, tail)?;
-    let ids = st.firsts.iter().map(|&i| i as u32).collect();
-    Ok(Some((example(l, act.ffn_down_in.clone(), act.residual.clone(), ids), act)))
+    Ok(Some((st.firsts.iter().map(|&i| i as u32).collect(), act)))
 }
 
 /// The training example of `l` from its features: the activations and the

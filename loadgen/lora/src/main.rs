@@ -101,10 +101,7 @@ impl Cache {
         if path.is_empty() {
             return Ok(());
         }
-        if let Some(d) = Path::new(path).parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
-        }
-        std::fs::write(path, serde_json::to_vec(self)?).with_context(|| format!("cannot write {path}"))
+        write_file(Path::new(path), &serde_json::to_vec(self)?)
     }
 }
 
@@ -139,7 +136,7 @@ fn featurise_all(
             None => {
                 let f = featurise(engine, probe, &l)
                     .context("llama.cpp evaluation")?
-                    .map(|(ex, _)| (ex.ffn_down_in, ex.residual, ex.ids));
+                    .map(|(ids, act)| (act.ffn_down_in, act.residual, ids));
                 cache.features.insert(key, f.clone());
                 evaluated += 1;
                 if evaluated % 200 == 0 {
@@ -217,17 +214,17 @@ fn main() -> anyhow::Result<()> {
         "curve": trained.curve,
         "evaluation": evaluation,
     });
-    write_report(&a.report, &report)?;
+    write_file(&a.report, serde_json::to_string_pretty(&report)?.as_bytes())?;
     print_summary(&report);
     Ok(())
 }
 
-fn write_report(path: &Path, report: &serde_json::Value) -> anyhow::Result<()> {
+/// Writes `bytes` to `path`, creating its folder.
+fn write_file(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
     }
-    std::fs::write(path, serde_json::to_string_pretty(report)?)
-        .with_context(|| format!("cannot write {}", path.display()))
+    std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// One line per split and situation: acceptable share and mean regret of

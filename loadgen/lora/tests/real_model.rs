@@ -71,9 +71,9 @@ fn the_probe_reads_what_the_worker_scores_and_the_head_recomputes_its_logits() {
     let mut probe = Probe::load(&model(), 2048, 2).unwrap();
     let head = Head::load(&model()).unwrap();
     let req = request();
-    let (ex, act) =
+    let (firsts, act) =
         featurise(&eng, &mut probe, &req).unwrap().expect("high-risk candidates differ in their first token");
-    assert_eq!((ex.ffn_down_in.len(), ex.residual.len()), (1536, 576), "SmolLM2-135M's n_ff and n_embd");
+    assert_eq!((act.ffn_down_in.len(), act.residual.len()), (1536, 576), "SmolLM2-135M's n_ff and n_embd");
 
     // The worker's own ranking: log-softmax of the same logits at the candidates.
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -82,13 +82,13 @@ fn the_probe_reads_what_the_worker_scores_and_the_head_recomputes_its_logits() {
         let m = act.logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         m + act.logits.iter().map(|l| (l - m).exp()).sum::<f32>().ln()
     };
-    for (id, lp) in ex.ids.iter().zip(&sc.logprobs) {
+    for (id, lp) in firsts.iter().zip(&sc.logprobs) {
         let probed = act.logits[*id as usize] - lse;
         assert!((probed - lp).abs() < 0.05, "token {id}: probe {probed} vs worker {lp}");
     }
 
     // From the probed residual the head gives llama.cpp's logits.
-    let ids = tokens_to_check(&act.logits, &ex.ids);
+    let ids = tokens_to_check(&act.logits, &firsts);
     let got = head.logits(&vec1(&act.residual), &rows(&head, &ids)).unwrap().to_vec2::<f32>().unwrap().remove(0);
     for (id, g) in ids.iter().zip(&got) {
         let want = act.logits[*id as usize];
@@ -103,7 +103,7 @@ fn an_adapter_written_here_moves_the_workers_logits_as_the_trainer_predicts() {
     let mut probe = Probe::load(&model(), 2048, 2).unwrap();
     let head = Head::load(&model()).unwrap();
     let req = request();
-    let (ex, act) = featurise(&base, &mut probe, &req).unwrap().unwrap();
+    let (firsts, act) = featurise(&base, &mut probe, &req).unwrap().unwrap();
 
     // A random rank-4 adapter, large enough to move the logits by several units.
     let mut rng = oorandom::Rand32::new(11);
@@ -115,8 +115,8 @@ fn an_adapter_written_here_moves_the_workers_logits_as_the_trainer_predicts() {
     let path = dir.path().join("adapter.gguf");
     adapter::write(&ad, head.layers, &path).unwrap();
 
-    let ids = tokens_to_check(&act.logits, &ex.ids);
-    let residual = (vec1(&act.residual) + ad.delta(&vec1(&ex.ffn_down_in)).unwrap()).unwrap();
+    let ids = tokens_to_check(&act.logits, &firsts);
+    let residual = (vec1(&act.residual) + ad.delta(&vec1(&act.ffn_down_in)).unwrap()).unwrap();
     let predicted = head.logits(&residual, &rows(&head, &ids)).unwrap().to_vec2::<f32>().unwrap().remove(0);
 
     let mut adapted = engine(Some((path, 1.0)));
@@ -138,8 +138,8 @@ fn an_adapter_written_here_moves_the_workers_logits_as_the_trainer_predicts() {
     // differences are the predicted logit differences.
     let deadline = Instant::now() + Duration::from_secs(30);
     let sc = adapted.score(&req.prefix, &req.tail, &req.prefill, &req.continuations, deadline).unwrap().unwrap();
-    let pred = |k: usize| predicted[ids.iter().position(|i| *i == ex.ids[k]).unwrap()];
-    for k in 1..ex.ids.len() {
+    let pred = |k: usize| predicted[ids.iter().position(|i| *i == firsts[k]).unwrap()];
+    for k in 1..firsts.len() {
         let (got, want) = (sc.logprobs[k] - sc.logprobs[0], pred(k) - pred(0));
         assert!((got - want).abs() < 0.25, "candidate {k} vs 0: worker {got}, predicted {want}");
     }
