@@ -238,6 +238,50 @@ pub struct Cell {
     pub model_latency_us: (u64, u64),
     /// Trigger-to-first-answer p50 / p99, µs (max over maps).
     pub trigger_to_advice_us: (u64, u64),
+    /// What the collisions hit.
+    pub hits: Hits,
+}
+
+/// Half the angle the three sensors cover, degrees: the side beams' mounting
+/// angle plus half their cone (30° + 12.5° in `hybridnav_sim::sensors`).
+pub fn sensor_view_deg() -> f64 {
+    use hybridnav_sim::sensors::{BEAM_MOUNT_RAD, CONE_FULL_ANGLE_RAD};
+    (BEAM_MOUNT_RAD[1].abs() + CONE_FULL_ANGLE_RAD / 2.0).to_degrees()
+}
+
+/// What a cell's collisions hit, and how many the sensors never saw coming.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct Hits {
+    /// Collisions with a map cell or edge.
+    pub obstacle: usize,
+    /// Collisions with a mover.
+    pub mover: usize,
+    /// Of those, with the mover beyond the sensors' view at contact (more
+    /// than [`sensor_view_deg`] off the heading): hit from the side or behind.
+    pub mover_side: usize,
+    /// Collisions with no valid reading at or below the high-risk threshold
+    /// (`critical_mm`) in the last second before the contact: the decision
+    /// function could not have asked for help on them.
+    pub unseen: usize,
+}
+
+impl Hits {
+    /// Counts the collisions of `rows`, `critical_mm` being the high-risk threshold.
+    fn of(rows: &[&Row], critical_mm: u16) -> Self {
+        let mut h = Hits::default();
+        let view = sensor_view_deg();
+        for e in rows.iter().map(|r| &r.episode).filter(|e| e.outcome == "collision") {
+            match e.hit {
+                Some("mover") => {
+                    h.mover += 1;
+                    h.mover_side += usize::from(e.hit_bearing_deg.is_some_and(|b| b.abs() > view));
+                }
+                _ => h.obstacle += 1,
+            }
+            h.unseen += usize::from(e.closest_seen_mm.is_none_or(|d| d > critical_mm));
+        }
+        h
+    }
 }
 
 fn aggregate(rows: &[&Row], reports: &[&SimReport]) -> Cell {
@@ -270,6 +314,7 @@ fn aggregate(rows: &[&Row], reports: &[&SimReport]) -> Cell {
         ),
         model_latency_us: (final_or_first(|s| s.p50), final_or_first(|s| s.p99)),
         trigger_to_advice_us: (lat("trigger_to_advice", |s| s.p50), lat("trigger_to_advice", |s| s.p99)),
+        hits: Hits::of(rows, ControllerConfig::default().decision.critical_mm),
     }
 }
 
@@ -767,13 +812,13 @@ fn comparisons(plan: &Plan) -> Vec<Comparison> {
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "cell,scenario,map,index,episode,outcome,duration_s,time_to_goal_s,deadlocks,deadlocks_recovered,barn_score,distance_m,triggers,advice,fallbacks,epsilon,return\n",
+        "cell,scenario,map,index,episode,outcome,duration_s,time_to_goal_s,deadlocks,deadlocks_recovered,barn_score,distance_m,triggers,advice,fallbacks,epsilon,return,hit,closest_seen_mm\n",
     );
     for r in rows {
         let e = &r.episode;
         let _ = writeln!(
             s,
-            "{},{:?},{},{},{},{},{:.2},{},{},{},{:.4},{:.2},{},{},{},{:.4},{:.3}",
+            "{},{:?},{},{},{},{},{:.2},{},{},{},{:.4},{:.2},{},{},{},{:.4},{:.3},{},{}",
             r.cell,
             r.scenario,
             r.map,
@@ -790,7 +835,9 @@ fn csv(rows: &[Row]) -> String {
             e.advice,
             e.fallbacks,
             e.epsilon,
-            e.episode_return
+            e.episode_return,
+            e.hit.unwrap_or(""),
+            e.closest_seen_mm.map_or(String::new(), |d| d.to_string())
         );
     }
     s.replace("Static", "static").replace("Dynamic", "dynamic")
@@ -829,7 +876,7 @@ fn markdown(
         let _ = writeln!(md, "| metric | {} |", header.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(cols.len()));
         type Fmt = fn(&Cell, Option<(f64, f64, f64, f64)>) -> String;
-        let metrics: [(&str, Fmt); 6] = [
+        let metrics: [(&str, Fmt); 7] = [
             ("successful navigation", |c, p| {
                 format!("{}{}", pct(&c.success), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.3 * 100.0)))
             }),
@@ -849,6 +896,10 @@ fn markdown(
                 format!("{}{}", secs(&c.time_to_goal_s), p.map_or(String::new(), |p| format!(" (paper {:.0})", p.1)))
             }),
             ("timeout", |c, _| pct(&c.timeout)),
+            ("collisions: with a mover (from the side) / unseen", |c, _| {
+                let h = c.hits;
+                format!("{} ({}) / {} of {}", h.mover, h.mover_side, h.unseen, h.mover + h.obstacle)
+            }),
             ("advice model / fallback / provisional; model p50 / p99", |c, _| {
                 if c.advice == (0, 0, 0) {
                     "–".into()
@@ -1090,5 +1141,48 @@ mod tests {
         let mut empty = args(&[]);
         empty.maps.clear();
         assert!(empty.check().unwrap_err().to_string().contains("--maps is empty"));
+    }
+
+    fn ended(outcome: &'static str, hit: Option<&'static str>, seen: Option<u16>, bearing: Option<f64>) -> Row {
+        Row {
+            cell: "q".into(),
+            scenario: ScenarioArg::Dynamic,
+            map: "m".into(),
+            index: 0,
+            episode: EpisodeRecord {
+                episode: 0,
+                outcome,
+                duration_s: 1.0,
+                time_to_goal_s: None,
+                deadlocks: 0,
+                deadlocks_recovered: 0,
+                barn_score: 0.0,
+                distance_m: 0.0,
+                triggers: 0,
+                advice: 0,
+                fallbacks: 0,
+                epsilon: 0.0,
+                episode_return: 0.0,
+                hit,
+                closest_seen_mm: seen,
+                hit_bearing_deg: bearing,
+            },
+        }
+    }
+
+    #[test]
+    fn collisions_are_counted_by_what_they_hit_and_whether_the_sensors_saw_it_coming() {
+        let rows = [
+            ended("collision", Some("mover"), Some(40), Some(95.0)), // side, seen
+            ended("collision", Some("mover"), Some(300), Some(-10.0)), // front, unseen
+            ended("collision", Some("mover"), Some(20), Some(-150.0)), // behind, seen
+            ended("collision", Some("obstacle"), Some(80), None),    // at the threshold: seen
+            ended("collision", Some("obstacle"), None, None),        // no valid reading: unseen
+            ended("success", None, None, None),
+            ended("timeout", None, None, None),
+        ];
+        let h = Hits::of(&rows.iter().collect::<Vec<_>>(), 80);
+        assert_eq!(h, Hits { obstacle: 2, mover: 3, mover_side: 2, unseen: 2 });
+        assert!((sensor_view_deg() - 42.5).abs() < 1e-9);
     }
 }

@@ -23,13 +23,15 @@ use hybridnav_firmware::qlearning::{QTABLE_BYTES, QTable};
 use hybridnav_firmware::{Controller, ControllerConfig, PolicyKind, Readings};
 use hybridnav_harness::{Link, Pty, ServiceOptions, ServiceSet};
 use hybridnav_protocol::Situation;
+use hybridnav_sim::collision::Contact;
+use hybridnav_sim::geom::wrap_angle;
 use hybridnav_sim::metrics::Estimate;
 use hybridnav_sim::world::episode_seed;
 use hybridnav_sim::{
     EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
 };
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -206,6 +208,18 @@ pub struct EpisodeRecord {
     /// The episode's return (sum of the controller's rewards).
     #[serde(rename = "return")]
     pub episode_return: f32,
+    /// Collisions: what the robot hit, `obstacle` (a map cell or edge) or `mover`.
+    pub hit: Option<&'static str>,
+    /// Collisions: the closest valid reading of any sensor over the last
+    /// second before the contact, mm (`None`: no valid reading at all). A
+    /// contact that no reading came near was invisible to the decision
+    /// function and to any advisor that reads the sensors.
+    pub closest_seen_mm: Option<u16>,
+    /// Collisions with a mover: where the mover's centre was at contact, in
+    /// degrees from the robot's heading (positive to the left, ±180 behind).
+    /// The sensors look ±42.5° (the side beams' cone edges,
+    /// `experiment::sensor_view_deg`); beyond that a mover arrives unseen.
+    pub hit_bearing_deg: Option<f64>,
 }
 
 /// What a run produced, beyond the report numbers: what the plots draw.
@@ -309,6 +323,19 @@ fn record_events(
         r.event(now_us, Level::Warning, "the shield refused the advised action".into())?;
     }
     Ok(())
+}
+
+/// Where `p` lies seen from `pose`, degrees from its heading (positive to the
+/// left, in (−180, 180]).
+fn bearing_deg(pose: Pose, p: Point) -> f64 {
+    wrap_angle((p.y - pose.y).atan2(p.x - pose.x) - pose.theta).to_degrees()
+}
+
+fn contact_name(c: Contact) -> &'static str {
+    match c {
+        Contact::Static => "obstacle",
+        Contact::Mover(_) => "mover",
+    }
 }
 
 fn outcome_name(o: Outcome) -> &'static str {
@@ -479,7 +506,16 @@ struct Played {
     outcome: Outcome,
     path: Vec<(f64, f64)>,
     tracker: EpisodeTracker,
+    /// What a collision touched.
+    hit: Option<Contact>,
+    /// The closest valid reading over the last second before the end.
+    closest_seen_mm: Option<u16>,
+    /// A mover hit: its bearing from the heading at contact, degrees.
+    hit_bearing_deg: Option<f64>,
 }
+
+/// Steps of closest readings kept for [`Played::closest_seen_mm`]: 1 s at 100 Hz.
+const SEEN_WINDOW_STEPS: usize = 100;
 
 /// A snapshot at a trigger, for the oracle.
 struct Fork {
@@ -550,6 +586,7 @@ impl Rig<'_> {
         let mut tracker = self.world.tracker();
         let mut path = Vec::new();
         let mut step = 0usize;
+        let mut seen: VecDeque<Option<u16>> = VecDeque::with_capacity(SEEN_WINDOW_STEPS);
         let realtime_start = (Instant::now(), self.g.mcu_us);
         loop {
             let next_us = self.g.mcu_us + 10_000;
@@ -562,6 +599,10 @@ impl Rig<'_> {
             }
             self.g.mcu_us = next_us;
             let readings = self.world.sense();
+            if seen.len() == SEEN_WINDOW_STEPS {
+                seen.pop_front();
+            }
+            seen.push_back(readings.tof.iter().filter_map(|r| r.ok()).min());
             let t0 = Instant::now();
             let out = self.ctl.step(&readings, next_us);
             self.g.lat.record("controller_step", t0.elapsed());
@@ -607,14 +648,20 @@ impl Rig<'_> {
                 self.send(frames)?;
                 self.g.sim_s += res.time_s;
                 path.push((pose.x, pose.y));
-                return Ok(Played { outcome, path, tracker });
+                let closest_seen_mm = seen.iter().flatten().min().copied();
+                let hit_bearing_deg = match res.contact {
+                    Some(Contact::Mover(i)) => self.world.movers().get(i).map(|m| bearing_deg(pose, m.position())),
+                    _ => None,
+                };
+                return Ok(Played { outcome, path, tracker, hit: res.contact, closest_seen_mm, hit_bearing_deg });
             }
         }
     }
 
     /// Keeps a measured episode's figures.
     fn keep(&mut self, ep: usize, played: Played, before: LinkStats) {
-        let Played { outcome, path, tracker } = played;
+        let Played { outcome, path, tracker, hit, closest_seen_mm, hit_bearing_deg } = played;
+        let collided = outcome == Outcome::Collision;
         let m = tracker.finish(outcome);
         let after = self.link_stats();
         self.g.records.push(EpisodeRecord {
@@ -631,6 +678,9 @@ impl Rig<'_> {
             fallbacks: after.fallback - before.fallback,
             epsilon: self.ctl.epsilon(),
             episode_return: self.ctl.last_episode_return(),
+            hit: hit.filter(|_| collided).map(contact_name),
+            closest_seen_mm: closest_seen_mm.filter(|_| collided),
+            hit_bearing_deg: hit_bearing_deg.filter(|_| collided),
         });
         self.g.traces.paths.push((outcome_name(outcome), path));
         if self.o.scenario == ScenarioArg::Dynamic && self.g.traces.movers.is_empty() {
@@ -794,4 +844,23 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
     let decisions = rig.services.as_ref().map(|s| s.link.decisions.records().to_vec()).unwrap_or_default();
     let Rig { g, .. } = rig;
     Ok(SimRun { report, traces: g.traces, grid, latencies: g.lat, decisions })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bearing_is_measured_from_the_heading_positive_to_the_left() {
+        let east = Pose { x: 1.0, y: 1.0, theta: 0.0 };
+        assert!((bearing_deg(east, Point { x: 2.0, y: 1.0 })).abs() < 1e-9);
+        assert!((bearing_deg(east, Point { x: 1.0, y: 2.0 }) - 90.0).abs() < 1e-9);
+        assert!((bearing_deg(east, Point { x: 1.0, y: 0.0 }) + 90.0).abs() < 1e-9);
+        let north = Pose { theta: core::f64::consts::FRAC_PI_2, ..east };
+        assert!(
+            (bearing_deg(north, Point { x: 2.0, y: 1.0 }) + 90.0).abs() < 1e-9,
+            "east of a robot facing north: its right"
+        );
+        assert!((bearing_deg(north, Point { x: 1.0, y: 0.0 }).abs() - 180.0).abs() < 1e-9, "behind");
+    }
 }
