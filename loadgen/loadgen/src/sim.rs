@@ -517,6 +517,24 @@ struct Played {
 /// Steps of closest readings kept for [`Played::closest_seen_mm`]: 1 s at 100 Hz.
 const SEEN_WINDOW_STEPS: usize = 100;
 
+/// The closest valid reading of each of the last [`SEEN_WINDOW_STEPS`] steps.
+#[derive(Default)]
+struct ClosestSeen(VecDeque<Option<u16>>);
+
+impl ClosestSeen {
+    fn push(&mut self, readings: &Readings) {
+        if self.0.len() == SEEN_WINDOW_STEPS {
+            self.0.pop_front();
+        }
+        self.0.push_back(readings.tof.iter().filter_map(|r| r.ok()).min());
+    }
+
+    /// The closest over the window (`None`: no valid reading in it).
+    fn min(&self) -> Option<u16> {
+        self.0.iter().flatten().min().copied()
+    }
+}
+
 /// A snapshot at a trigger, for the oracle.
 struct Fork {
     trigger: hybridnav_protocol::Trigger,
@@ -581,12 +599,21 @@ impl Rig<'_> {
         Ok(())
     }
 
+    /// Where the mover the robot touches is, degrees from the heading (`None`
+    /// for no contact or an obstacle).
+    fn mover_bearing(&self, contact: Option<Contact>, pose: Pose) -> Option<f64> {
+        match contact {
+            Some(Contact::Mover(i)) => self.world.movers().get(i).map(|m| bearing_deg(pose, m.position())),
+            _ => None,
+        }
+    }
+
     /// One episode; returns its outcome and the trajectory kept for plots.
     fn episode(&mut self, training: bool) -> anyhow::Result<Played> {
         let mut tracker = self.world.tracker();
         let mut path = Vec::new();
         let mut step = 0usize;
-        let mut seen: VecDeque<Option<u16>> = VecDeque::with_capacity(SEEN_WINDOW_STEPS);
+        let mut seen = ClosestSeen::default();
         let realtime_start = (Instant::now(), self.g.mcu_us);
         loop {
             let next_us = self.g.mcu_us + 10_000;
@@ -599,10 +626,7 @@ impl Rig<'_> {
             }
             self.g.mcu_us = next_us;
             let readings = self.world.sense();
-            if seen.len() == SEEN_WINDOW_STEPS {
-                seen.pop_front();
-            }
-            seen.push_back(readings.tof.iter().filter_map(|r| r.ok()).min());
+            seen.push(&readings);
             let t0 = Instant::now();
             let out = self.ctl.step(&readings, next_us);
             self.g.lat.record("controller_step", t0.elapsed());
@@ -648,12 +672,9 @@ impl Rig<'_> {
                 self.send(frames)?;
                 self.g.sim_s += res.time_s;
                 path.push((pose.x, pose.y));
-                let closest_seen_mm = seen.iter().flatten().min().copied();
-                let hit_bearing_deg = match res.contact {
-                    Some(Contact::Mover(i)) => self.world.movers().get(i).map(|m| bearing_deg(pose, m.position())),
-                    _ => None,
-                };
-                return Ok(Played { outcome, path, tracker, hit: res.contact, closest_seen_mm, hit_bearing_deg });
+                let hit_bearing_deg = self.mover_bearing(res.contact, pose);
+                let (hit, closest_seen_mm) = (res.contact, seen.min());
+                return Ok(Played { outcome, path, tracker, hit, closest_seen_mm, hit_bearing_deg });
             }
         }
     }
