@@ -812,13 +812,13 @@ fn comparisons(plan: &Plan) -> Vec<Comparison> {
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "cell,scenario,map,index,episode,outcome,duration_s,time_to_goal_s,deadlocks,deadlocks_recovered,barn_score,distance_m,triggers,advice,fallbacks,epsilon,return,hit,closest_seen_mm\n",
+        "cell,scenario,map,index,episode,outcome,duration_s,time_to_goal_s,deadlocks,deadlocks_recovered,barn_score,distance_m,triggers,advice,fallbacks,epsilon,return,hit,closest_seen_mm,hit_bearing_deg\n",
     );
     for r in rows {
         let e = &r.episode;
         let _ = writeln!(
             s,
-            "{},{:?},{},{},{},{},{:.2},{},{},{},{:.4},{:.2},{},{},{},{:.4},{:.3},{},{}",
+            "{},{:?},{},{},{},{},{:.2},{},{},{},{:.4},{:.2},{},{},{},{:.4},{:.3},{},{},{}",
             r.cell,
             r.scenario,
             r.map,
@@ -837,7 +837,8 @@ fn csv(rows: &[Row]) -> String {
             e.epsilon,
             e.episode_return,
             e.hit.unwrap_or(""),
-            e.closest_seen_mm.map_or(String::new(), |d| d.to_string())
+            e.closest_seen_mm.map_or(String::new(), |d| d.to_string()),
+            e.hit_bearing_deg.map_or(String::new(), |b| format!("{b:.1}"))
         );
     }
     s.replace("Static", "static").replace("Dynamic", "dynamic")
