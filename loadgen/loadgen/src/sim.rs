@@ -506,9 +506,10 @@ struct Played {
     outcome: Outcome,
     path: Vec<(f64, f64)>,
     tracker: EpisodeTracker,
-    /// What a collision touched.
+    /// What a collision touched (`None` for any other end: a contact always
+    /// ends the episode as a collision).
     hit: Option<Contact>,
-    /// The closest valid reading over the last second before the end.
+    /// A collision: the closest valid reading over the last second before it.
     closest_seen_mm: Option<u16>,
     /// A mover hit: its bearing from the heading at contact, degrees.
     hit_bearing_deg: Option<f64>,
@@ -673,7 +674,7 @@ impl Rig<'_> {
                 self.g.sim_s += res.time_s;
                 path.push((pose.x, pose.y));
                 let hit_bearing_deg = self.mover_bearing(res.contact, pose);
-                let (hit, closest_seen_mm) = (res.contact, seen.min());
+                let (hit, closest_seen_mm) = (res.contact, seen.min().filter(|_| res.collision));
                 return Ok(Played { outcome, path, tracker, hit, closest_seen_mm, hit_bearing_deg });
             }
         }
@@ -682,7 +683,6 @@ impl Rig<'_> {
     /// Keeps a measured episode's figures.
     fn keep(&mut self, ep: usize, played: Played, before: LinkStats) {
         let Played { outcome, path, tracker, hit, closest_seen_mm, hit_bearing_deg } = played;
-        let collided = outcome == Outcome::Collision;
         let m = tracker.finish(outcome);
         let after = self.link_stats();
         self.g.records.push(EpisodeRecord {
@@ -699,9 +699,9 @@ impl Rig<'_> {
             fallbacks: after.fallback - before.fallback,
             epsilon: self.ctl.epsilon(),
             episode_return: self.ctl.last_episode_return(),
-            hit: hit.filter(|_| collided).map(contact_name),
-            closest_seen_mm: closest_seen_mm.filter(|_| collided),
-            hit_bearing_deg: hit_bearing_deg.filter(|_| collided),
+            hit: hit.map(contact_name),
+            closest_seen_mm,
+            hit_bearing_deg,
         });
         self.g.traces.paths.push((outcome_name(outcome), path));
         if self.o.scenario == ScenarioArg::Dynamic && self.g.traces.movers.is_empty() {

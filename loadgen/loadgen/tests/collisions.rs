@@ -3,26 +3,14 @@
 //! kind, the closest reading before it and — movers only — the mover's bearing;
 //! episodes that did not collide carry none of them.
 
-use std::process::Command;
+mod common;
 
 fn episodes(scenario: &str, dir: &std::path::Path) -> Vec<serde_json::Value> {
-    let report = dir.join(format!("{scenario}.json"));
-    let table = dir.join(format!("{scenario}.bin"));
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     // Seed 5 on barn_91 with a barely trained table: seven obstacle hits and
     // one mover in the dynamic scenario (fixed by the seed, see determinism.rs).
-    let out = Command::new(env!("CARGO_BIN_EXE_loadgen"))
-        .current_dir(&root)
-        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_91.yaml", "--method", "q", "--scenario", scenario])
-        .args(["--episodes", "8", "--train-episodes", "20", "--timeout-s", "60", "--seed", "5"])
-        .arg("--q-table")
-        .arg(&table)
-        .arg("--report-json")
-        .arg(&report)
-        .output()
-        .expect("run loadgen");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let args = ["--map", "loadgen/maps/barn-dev/barn_91.yaml", "--method", "q", "--scenario", scenario];
+    let run = ["--episodes", "8", "--train-episodes", "20", "--timeout-s", "60", "--seed", "5"];
+    let v = common::sim_report(dir, scenario, &[&args[..], &run[..]].concat());
     v["per_episode"].as_array().unwrap().clone()
 }
 
@@ -58,4 +46,11 @@ fn a_collision_says_what_it_hit_and_where_a_mover_came_from() {
     let still = episodes("static", dir.path());
     assert!(still.iter().all(|e| e["hit"] != "mover"), "{still:?}");
     assert!(still.iter().any(|e| e["hit"] == "obstacle"), "{still:?}");
+    // Every dynamic episode above collided; the static run has one that did
+    // not (a timeout), and it carries none of the collision fields.
+    let ended_otherwise: Vec<_> = still.iter().filter(|e| e["outcome"] != "collision").collect();
+    assert!(!ended_otherwise.is_empty(), "the run must end an episode otherwise to test it: {still:?}");
+    for e in ended_otherwise {
+        assert!(e["hit"].is_null() && e["closest_seen_mm"].is_null() && e["hit_bearing_deg"].is_null(), "{e}");
+    }
 }
