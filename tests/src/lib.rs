@@ -30,13 +30,15 @@ pub fn telemetry(seq: u32) -> Message {
     Message::Telemetry(hybridnav_advice::samples::telemetry(seq))
 }
 
-/// The base config of the tests: the default model (absolute path), 200 ms
+/// The base config of the tests: the default model and prefix cache (absolute paths), 200 ms
 /// heartbeats, everything else default.
 pub fn base_config() -> Config {
     let mut c = Config::default();
     let model = root().join(&c.llm.model);
     assert!(model.is_file(), "the default model {} is missing: run `make model` (make test does it)", model.display());
     c.llm.model = model.display().to_string();
+    // One prefix cache for every test, where the repository's own runs keep it.
+    c.llm.prefix_cache = root().join(&c.llm.prefix_cache).display().to_string();
     c.bus.heartbeat_ms = 200;
     c
 }

@@ -201,6 +201,45 @@ fn kill_9_of_a_service_is_restarted_by_the_supervisor_and_the_next_trigger_is_an
     assert!(rig.services.log().contains("service died"));
 }
 
+/// The prefix cache end to end: the first llm-worker of a set evaluates every
+/// prompt prefix and stores the states in `llm.prefix_cache`; killed with
+/// SIGKILL, the worker the supervisor starts again loads every one of them
+/// instead (`warm_restored`), so it is warm without evaluating anything.
+#[test]
+fn a_restarted_llm_worker_is_warm_from_the_prefix_states_its_first_run_stored() {
+    let _x = exclusive();
+    let cache = tempfile::tempdir().unwrap();
+    let mut cfg = base_config();
+    cfg.llm.prefix_cache = cache.path().display().to_string();
+    let rig = Rig::start(cfg, "prefix-cache", true);
+    let mut m = Monitor::new(&rig.services.config, "e2e-prefix-mon").unwrap();
+    assert!(m.wait_for_all(&["llm-worker"], Duration::from_secs(5)).unwrap());
+    let first = m.counters("llm-worker");
+    assert_eq!(first.get("warm_restored"), Some(&0), "an empty cache restores nothing: {first:?}");
+    assert!(first.get("prefix_misses").is_some_and(|n| *n > 0), "the first run evaluates: {first:?}");
+    let stored = std::fs::read_dir(cache.path())
+        .unwrap()
+        .filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "kv")))
+        .count() as u64;
+    assert!(stored > 0, "no prefix state stored in {}", cache.path().display());
+
+    let pid = m.latest["llm-worker"].pid;
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    let end = Instant::now() + Duration::from_secs(60);
+    let warm_again = loop {
+        m.poll(Duration::from_millis(100)).unwrap();
+        let c = m.counters("llm-worker");
+        let done = m.latest["llm-worker"].pid != pid && c.get("warm_prefixes") == first.get("warm_prefixes");
+        if done || Instant::now() > end {
+            break done;
+        }
+    };
+    assert!(warm_again, "no warm restart\n{}", rig.services.log());
+    let again = m.counters("llm-worker");
+    assert_eq!(again.get("warm_restored"), Some(&stored), "every stored state loaded: {again:?}");
+    assert_eq!(again.get("prefix_misses"), Some(&0), "nothing evaluated: {again:?}");
+}
+
 #[test]
 fn the_rag_store_keeps_an_outcome_across_kill_9_and_a_restart() {
     let _x = exclusive();

@@ -164,7 +164,13 @@ fn main() -> anyhow::Result<()> {
             a.train
         );
     }
-    let cfg = EngineConfig { threads: a.threads.max(1) as u32, context: 2048, max_tokens: 48, lora: None };
+    let cfg = EngineConfig {
+        threads: a.threads.max(1) as u32,
+        context: 2048,
+        max_tokens: 48,
+        lora: None,
+        prefix_cache: None,
+    };
     let engine = LlamaEngine::load(&a.model, SYSTEM_PROMPT, cfg).context("loading the model")?;
     let mut probe = Probe::load(&a.model, 2048, a.threads).context("loading the model's probe")?;
     let head = Head::load(&a.model).context("reading the model's output head")?;

@@ -20,8 +20,12 @@ fn model() -> PathBuf {
 }
 
 fn engine(lora: Option<(PathBuf, f32)>) -> LlamaEngine {
-    LlamaEngine::load(&model(), SYSTEM_PROMPT, EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora })
-        .expect("the default model is installed by make model")
+    LlamaEngine::load(
+        &model(),
+        SYSTEM_PROMPT,
+        EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora, prefix_cache: None },
+    )
+    .expect("the default model is installed by make model")
 }
 
 /// A high-risk trigger's request, labelled arbitrarily (labels do not matter here).

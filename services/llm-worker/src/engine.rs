@@ -21,6 +21,7 @@
 //! up at once when it cannot finish in time, so a late request does not take
 //! the model from the next one.
 
+use crate::prefix_store::PrefixStore;
 use llama_cpp_2::context::LlamaContext;
 use llama_cpp_2::context::params::LlamaContextParams;
 use llama_cpp_2::llama_backend::LlamaBackend;
@@ -62,6 +63,22 @@ pub struct EngineConfig {
     /// A LoRA adapter (GGUF) and its scale, applied where candidates are
     /// scored ([`Engine::score`]); generation runs on the base model.
     pub lora: Option<(std::path::PathBuf, f32)>,
+    /// A directory that keeps the prefixes' KV states across runs
+    /// ([`crate::prefix_store`]; [`Engine::warm`] reads and writes it). Not
+    /// used with a LoRA adapter: a prefix's state then depends on whether the
+    /// adapter was applied when it was evaluated.
+    pub prefix_cache: Option<std::path::PathBuf>,
+}
+
+/// How [`Engine::warm`] made a prefix warm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Warmed {
+    /// Its state was already kept.
+    Kept,
+    /// Its state was loaded from the prefix cache on disk.
+    Restored,
+    /// It was evaluated (and, with a prefix cache, stored there).
+    Computed,
 }
 
 /// One answer and what it cost.
@@ -141,8 +158,9 @@ pub trait Engine {
     /// Whether the next `score`s use the LoRA adapter, when one is loaded
     /// (it is trained for some situations only). Default: they do.
     fn adapt(&mut self, _on: bool) {}
-    /// Computes and keeps the KV state of a prefix ahead of time.
-    fn warm(&mut self, prefix: &str) -> Result<(), EngineError>;
+    /// Computes (or loads from the prefix cache) and keeps the KV state of a
+    /// prefix ahead of time.
+    fn warm(&mut self, prefix: &str) -> Result<Warmed, EngineError>;
     /// Whether a prefix's KV state is kept.
     fn is_warm(&self, prefix: &str) -> bool;
     /// Token counts (rendered prefix, rendered tail) of a prompt.
@@ -192,6 +210,8 @@ pub struct LlamaEngine {
     pub hits: u64,
     /// Prefix lookups that had to evaluate the prefix.
     pub misses: u64,
+    /// The prefixes' KV states on disk, if kept there.
+    store: Option<PrefixStore>,
 }
 
 /// A loaded LoRA adapter, its scale and whether the context applies it now.
@@ -286,6 +306,43 @@ pub fn backend() -> Result<&'static LlamaBackend, EngineError> {
 }
 
 impl LlamaEngine {
+    /// Loads the stored state of `rendered` into sequence 0 and keeps it, if
+    /// the prefix cache holds a whole file whose tokens are this prefix's.
+    /// Anything else — no file, a damaged one, one llama.cpp cannot read —
+    /// leaves the KV cache empty and returns false (and a file that failed
+    /// to load is removed, so it is computed and stored again).
+    fn restore_stored(&mut self, rendered: &str) -> bool {
+        let Some(store) = self.store.clone() else { return false };
+        let Some(path) = store.verified(rendered) else { return false };
+        let tokens = self.tokenize(rendered, true);
+        self.keep_current();
+        self.ctx.clear_kv_cache();
+        let loaded = self.ctx.state_seq_load_file(&path, 0, tokens.len() + 1).ok().filter(|(t, _)| *t == tokens);
+        let state = loaded.and_then(|_| self.ctx.state_seq_get(0, LlamaStateSeqFlags::empty()).ok());
+        let Some(state) = state else {
+            tracing::warn!(path = %path.display(), "stored prefix state does not load; computing it again");
+            self.ctx.clear_kv_cache();
+            store.discard(rendered);
+            return false;
+        };
+        self.cache.insert(rendered.to_string(), Cached { state, tokens: tokens.len(), tail: Vec::new() });
+        self.current = Some(Current { prefix: rendered.to_string(), tokens: tokens.len(), tail: Vec::new() });
+        true
+    }
+
+    /// Writes the state of `rendered`, just evaluated into sequence 0 with
+    /// nothing after it, to the prefix cache. A failure is logged: the cache
+    /// only saves time.
+    fn store_current(&self, rendered: &str) {
+        let Some(store) = &self.store else { return };
+        let tokens = self.tokenize(rendered, true);
+        let saved = store
+            .save(rendered, |p| self.ctx.state_seq_save_file(p, 0, &tokens).map(|_| ()).map_err(|e| e.to_string()));
+        if let Err(e) = saved {
+            tracing::warn!(error = %e, "prefix state not stored");
+        }
+    }
+
     /// Loads `model` (any llama.cpp GGUF) and creates its context. The backend
     /// and model live for the rest of the process.
     pub fn load(model_path: &Path, system: &str, cfg: EngineConfig) -> Result<LlamaEngine, EngineError> {
@@ -312,6 +369,10 @@ impl LlamaEngine {
                 return Err(EngineError::Llama(format!("LoRA adapter {} does not exist", path.display())));
             }
             None => None,
+        };
+        let store = match (&cfg.prefix_cache, &adapter) {
+            (Some(dir), None) => Some(PrefixStore::open(dir, model_path, cfg.context).map_err(llama)?),
+            _ => None,
         };
         let model: &'static LlamaModel = Box::leak(Box::new(model));
         let n_ctx = NonZeroU32::new(cfg.context).ok_or_else(|| llama("context must be > 0"))?;
@@ -340,6 +401,7 @@ impl LlamaEngine {
             adapt: true,
             hits: 0,
             misses: 0,
+            store,
         })
     }
 
@@ -679,12 +741,17 @@ impl Engine for LlamaEngine {
         self.adapt = on;
     }
 
-    fn warm(&mut self, prefix: &str) -> Result<(), EngineError> {
+    fn warm(&mut self, prefix: &str) -> Result<Warmed, EngineError> {
         let (rp, _) = self.render(prefix, "");
-        if !self.cache.contains_key(&rp) {
-            self.load_prefix(&rp, &[])?;
+        if self.cache.contains_key(&rp) {
+            return Ok(Warmed::Kept);
         }
-        Ok(())
+        if self.restore_stored(&rp) {
+            return Ok(Warmed::Restored);
+        }
+        self.load_prefix(&rp, &[])?;
+        self.store_current(&rp);
+        Ok(Warmed::Computed)
     }
 
     fn is_warm(&self, prefix: &str) -> bool {
@@ -712,14 +779,64 @@ mod tests {
     }
 
     fn real_engine() -> LlamaEngine {
+        real_engine_caching(None)
+    }
+
+    fn real_engine_caching(prefix_cache: Option<&Path>) -> LlamaEngine {
         let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/SmolLM2-135M-Instruct.Q4_1.gguf");
         assert!(model.is_file(), "{} missing: make model", model.display());
+        let prefix_cache = prefix_cache.map(Path::to_path_buf);
         LlamaEngine::load(
             &model,
             hybridnav_advice::SYSTEM_PROMPT,
-            EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None },
+            EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None, prefix_cache },
         )
         .unwrap()
+    }
+
+    /// A prefix evaluated once is stored; the next engine (a restarted
+    /// worker) loads it without evaluating anything and then ranks the
+    /// candidates exactly as the engine that evaluated it. A damaged file is
+    /// never loaded: it is evaluated and stored again.
+    #[test]
+    fn a_stored_prefix_warms_the_next_engine_with_the_same_scores_and_a_damaged_one_is_recomputed() {
+        let _one = one_at_a_time();
+        let dir = tempfile::tempdir().unwrap();
+        let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning)
+            .into_iter()
+            .find(|t| t.situation() == hybridnav_protocol::Situation::HighRiskAvoidance)
+            .unwrap();
+        let p = hybridnav_advice::prompt(&t, &[]);
+        let far = Instant::now() + Duration::from_secs(60);
+        let conts = ["left\"}".to_string(), "right\"}".to_string(), "stop\"}".to_string()];
+        let score = |e: &mut LlamaEngine| {
+            e.score(&p.prefix, &p.tail, "{\"action\":\"", &conts, far).unwrap().expect("first tokens differ")
+        };
+
+        let mut a = real_engine_caching(Some(dir.path()));
+        assert_eq!(a.warm(&p.prefix).unwrap(), Warmed::Computed);
+        assert_eq!(a.warm(&p.prefix).unwrap(), Warmed::Kept);
+        let computed = score(&mut a);
+        let stored: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().path()).collect();
+        assert_eq!(stored.len(), 2, "a state and its checksum: {stored:?}");
+
+        let mut b = real_engine_caching(Some(dir.path()));
+        assert_eq!(b.warm(&p.prefix).unwrap(), Warmed::Restored);
+        assert_eq!(b.misses, 0, "nothing evaluated to warm it");
+        let restored = score(&mut b);
+        assert_eq!(restored.best, computed.best);
+        for (x, y) in restored.logprobs.iter().zip(&computed.logprobs) {
+            assert!((x - y).abs() < 1e-5, "{:?} vs {:?}", restored.logprobs, computed.logprobs);
+        }
+
+        let kv = stored.iter().find(|p| p.extension().is_some_and(|x| x == "kv")).unwrap();
+        let mut bytes = std::fs::read(kv).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x5a;
+        std::fs::write(kv, &bytes).unwrap();
+        let mut c = real_engine_caching(Some(dir.path()));
+        assert_eq!(c.warm(&p.prefix).unwrap(), Warmed::Computed, "a damaged state is not loaded");
+        assert_eq!(real_engine_caching(Some(dir.path())).warm(&p.prefix).unwrap(), Warmed::Restored, "stored again");
     }
 
     /// A deadline that expires while the real model is generating: the engine

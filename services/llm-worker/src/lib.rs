@@ -5,4 +5,5 @@
 //! trained on exactly the tokens the worker evaluates.
 
 pub mod engine;
+pub mod prefix_store;
 pub mod worker;

@@ -26,7 +26,7 @@ use hybridnav_config::{Config, LlmConfig};
 use hybridnav_protocol::{Policy, Situation};
 use hybridnav_service::{Health, Shutdown, init_logging, load_config, rss_kb, state};
 use iceoryx2::prelude::CallbackProgression;
-use llm_worker::engine::{Engine, EngineConfig, LlamaEngine};
+use llm_worker::engine::{Engine, EngineConfig, LlamaEngine, Warmed};
 use llm_worker::worker::{self, Decision, Job, Queue, decide};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -102,6 +102,8 @@ struct Stats {
     /// 0 loading, 1 loaded, 2 unavailable (the fallback answers everything).
     model_state: AtomicU64,
     warm_prefixes: AtomicU64,
+    /// Of `warm_prefixes`, those loaded from the prefix cache on disk.
+    warm_restored: AtomicU64,
 }
 
 impl Stats {
@@ -153,6 +155,7 @@ impl Stats {
             ("late_dropped", g(&self.late)),
             ("model_state", g(&self.model_state)),
             ("warm_prefixes", g(&self.warm_prefixes)),
+            ("warm_restored", g(&self.warm_restored)),
             ("rss_kb", rss_kb()),
         ]
     }
@@ -164,6 +167,7 @@ fn engine_config(cfg: &LlmConfig) -> EngineConfig {
         context: cfg.context,
         max_tokens: cfg.max_tokens,
         lora: (!cfg.lora.is_empty()).then(|| (PathBuf::from(&cfg.lora), cfg.lora_scale)),
+        prefix_cache: (!cfg.prefix_cache.is_empty()).then(|| PathBuf::from(&cfg.prefix_cache)),
     }
 }
 
@@ -259,11 +263,16 @@ fn inference(
                 && let Some(p) = to_warm.pop()
             {
                 match e.warm(&p) {
-                    Ok(()) => {
+                    Ok(w) => {
                         stats.warm_prefixes.fetch_add(1, Ordering::Relaxed);
+                        if w == Warmed::Restored {
+                            stats.warm_restored.fetch_add(1, Ordering::Relaxed);
+                        }
                     }
                     Err(err) => warn!(error = %err, "prefix warm-up failed"),
                 }
+                stats.prefix_hits.store(e.hits, Ordering::Relaxed);
+                stats.prefix_misses.store(e.misses, Ordering::Relaxed);
             }
             continue;
         };

@@ -321,6 +321,7 @@ fn score_choice(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::Warmed;
     use hybridnav_advice::samples::all;
     use hybridnav_bus::{BusTrigger, PromptHeader};
     use hybridnav_protocol::{Action, Policy, Situation};
@@ -376,8 +377,8 @@ mod tests {
         fn adapt(&mut self, on: bool) {
             self.adapted.push(on);
         }
-        fn warm(&mut self, _: &str) -> Result<(), EngineError> {
-            Ok(())
+        fn warm(&mut self, _: &str) -> Result<Warmed, EngineError> {
+            Ok(Warmed::Kept)
         }
         fn is_warm(&self, _: &str) -> bool {
             true

@@ -193,6 +193,11 @@ pub struct LlmConfig {
     /// Default: what `lora` distils by default, `high_risk_avoidance`,
     /// `deadlock_resolution`, `navigation_optimization`.
     pub lora_situations: Vec<String>,
+    /// A directory where the worker keeps the prompt prefixes' KV states
+    /// across runs, so that it starts warm (llm-worker's `prefix_store`;
+    /// a few MB per prefix, ~0.2 GB for all of SmolLM2's). Not used with a
+    /// LoRA adapter. Default `var/prefix-cache`; empty: off.
+    pub prefix_cache: String,
 }
 
 /// The rule-based advisor's AdaptiveSpeed answers at high, medium and low
@@ -253,6 +258,7 @@ impl Default for LlmConfig {
             lora_situations: ["high_risk_avoidance", "deadlock_resolution", "navigation_optimization"]
                 .map(String::from)
                 .to_vec(),
+            prefix_cache: "var/prefix-cache".into(),
         }
     }
 }
@@ -591,6 +597,7 @@ mod tests {
         let c = Config::from_toml(text, "deploy/hybridnav.toml").unwrap();
         assert_eq!(c.bus.iceoryx2_config, "/etc/hybridnav/iceoryx2.toml");
         assert_eq!(c.llm.threads, 3);
+        assert_eq!(c.llm.prefix_cache, "/var/lib/hybridnav/prefix-cache");
     }
 
     #[test]

@@ -1,0 +1,206 @@
+//! The prompt prefixes' KV states on disk (`llm.prefix_cache`), so that a
+//! worker that starts again — after a crash, a restart by the supervisor, or
+//! the next test — is warm in milliseconds instead of evaluating every prefix
+//! again (~1 s each for SmolLM2-135M on two cores, ~20 s for all of them).
+//!
+//! One file per rendered prefix, written by llama.cpp itself
+//! (`llama_state_seq_save_file`: its own header, the prefix's tokens, the KV
+//! state), named by a CRC-64 of what the state depends on — this module's
+//! format, the model file (canonical path, length, modification time), the
+//! context size and the rendered prefix text — so a changed model, context or
+//! prompt never finds an old file. Beside it a checksum file holds the KV
+//! file's length and CRC-64: a file damaged on disk, or one whose writer died
+//! half-way, fails the check and is computed again, never loaded. llama.cpp's
+//! own loader checks the shape (layers, KV size) and the engine compares the
+//! stored tokens with the prefix's, so a file from another llama.cpp build
+//! that it cannot read is also computed again.
+//!
+//! Files are written to a temporary name and renamed, so a reader sees a
+//! whole file or none; concurrent workers sharing a directory at worst both
+//! compute the same prefix.
+//!
+//! Hand-written because no crate does this: llama.cpp's state files are
+//! opaque, and what makes one stale is ours to say.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Bumped when what a file holds or how its name is made changes.
+const FORMAT: &str = "hybridnav-prefix-kv-1";
+
+const CRC: crc::Crc<u64, crc::Table<16>> = crc::Crc::<u64, crc::Table<16>>::new(&crc::CRC_64_XZ);
+
+/// What went wrong with the store.
+#[derive(Debug, thiserror::Error)]
+pub enum PrefixStoreError {
+    /// A file or the directory could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// llama.cpp could not write the state.
+    #[error("llama.cpp could not save the state to {path}: {why}")]
+    Save {
+        /// The path.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PrefixStoreError + '_ {
+    move |source| PrefixStoreError::Io { path: path.to_path_buf(), source }
+}
+
+/// A directory of prefix states for one model and context size.
+#[derive(Debug, Clone)]
+pub struct PrefixStore {
+    dir: PathBuf,
+    identity: String,
+}
+
+impl PrefixStore {
+    /// The store in `dir` (created if missing) for `model` run with a context
+    /// of `context` tokens.
+    pub fn open(dir: &Path, model: &Path, context: u32) -> Result<PrefixStore, PrefixStoreError> {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let canonical = model.canonicalize().map_err(io(model))?;
+        let meta = std::fs::metadata(&canonical).map_err(io(model))?;
+        let mtime_ns =
+            meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos());
+        let identity = format!("{FORMAT}\n{}\n{}\n{mtime_ns}\nctx {context}\n", canonical.display(), meta.len());
+        Ok(PrefixStore { dir: dir.to_path_buf(), identity })
+    }
+
+    /// The KV file and the checksum file of `rendered`.
+    fn paths(&self, rendered: &str) -> (PathBuf, PathBuf) {
+        let mut digest = CRC.digest();
+        digest.update(self.identity.as_bytes());
+        digest.update(rendered.as_bytes());
+        let name = format!("{:016x}", digest.finalize());
+        (self.dir.join(format!("{name}.kv")), self.dir.join(format!("{name}.sum")))
+    }
+
+    /// The KV file of `rendered`, if one is stored whole: its checksum file
+    /// names its length and CRC-64 and the file has them.
+    pub fn verified(&self, rendered: &str) -> Option<PathBuf> {
+        let (kv, sum) = self.paths(rendered);
+        let expected = std::fs::read_to_string(&sum).ok()?;
+        let bytes = std::fs::read(&kv).ok()?;
+        (expected.trim() == checksum_line(&bytes)).then_some(kv)
+    }
+
+    /// Stores the state of `rendered`: `write` writes it to the path it is
+    /// given (llama.cpp's save), then the file is checksummed and moved into
+    /// place.
+    pub fn save(
+        &self,
+        rendered: &str,
+        write: impl FnOnce(&Path) -> Result<(), String>,
+    ) -> Result<PathBuf, PrefixStoreError> {
+        let (kv, sum) = self.paths(rendered);
+        let tmp = kv.with_extension(format!("kv.tmp-{}", std::process::id()));
+        if let Err(why) = write(&tmp) {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(PrefixStoreError::Save { path: tmp, why });
+        }
+        let result = (|| {
+            let bytes = std::fs::read(&tmp).map_err(io(&tmp))?;
+            let sum_tmp = sum.with_extension(format!("sum.tmp-{}", std::process::id()));
+            let mut f = std::fs::File::create(&sum_tmp).map_err(io(&sum_tmp))?;
+            writeln!(f, "{}", checksum_line(&bytes)).map_err(io(&sum_tmp))?;
+            // The KV file first: a reader between the two renames sees the new
+            // file with the old checksum, which fails, and computes again.
+            std::fs::rename(&tmp, &kv).map_err(io(&kv))?;
+            std::fs::rename(&sum_tmp, &sum).map_err(io(&sum))
+        })();
+        let _ = std::fs::remove_file(&tmp);
+        result.map(|()| kv)
+    }
+
+    /// Removes what is stored for `rendered` (a file that would not load).
+    pub fn discard(&self, rendered: &str) {
+        let (kv, sum) = self.paths(rendered);
+        let _ = std::fs::remove_file(sum);
+        let _ = std::fs::remove_file(kv);
+    }
+}
+
+fn checksum_line(bytes: &[u8]) -> String {
+    format!("{} {:016x}", bytes.len(), CRC.checksum(bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn store(dir: &Path, model: &Path, ctx: u32) -> PrefixStore {
+        PrefixStore::open(dir, model, ctx).unwrap()
+    }
+
+    fn setup() -> (tempfile::TempDir, PathBuf) {
+        let tmp = tempfile::tempdir().unwrap();
+        let model = tmp.path().join("model.gguf");
+        std::fs::write(&model, b"not really a model").unwrap();
+        (tmp, model)
+    }
+
+    fn write_bytes(b: &'static [u8]) -> impl FnOnce(&Path) -> Result<(), String> {
+        move |p| std::fs::write(p, b).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_saved_state_is_found_whole_and_only_for_its_prefix_model_and_context() {
+        let (tmp, model) = setup();
+        let s = store(&tmp.path().join("cache"), &model, 2048);
+        assert_eq!(s.verified("prefix A"), None);
+        let kv = s.save("prefix A", write_bytes(b"kv state of A")).unwrap();
+        assert_eq!(s.verified("prefix A"), Some(kv.clone()));
+        assert_eq!(std::fs::read(&kv).unwrap(), b"kv state of A");
+        assert_eq!(s.verified("prefix B"), None);
+        assert_eq!(store(&tmp.path().join("cache"), &model, 1024).verified("prefix A"), None, "other context");
+        // The model file changes (a new download): its states are stale.
+        std::fs::write(&model, b"another model, longer than the first").unwrap();
+        assert_eq!(store(&tmp.path().join("cache"), &model, 2048).verified("prefix A"), None, "other model");
+        // No temporary file is left behind.
+        let names: Vec<_> =
+            std::fs::read_dir(tmp.path().join("cache")).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn a_damaged_or_half_written_file_is_not_offered() {
+        let (tmp, model) = setup();
+        let s = store(tmp.path(), &model, 2048);
+        let kv = s.save("p", write_bytes(b"0123456789")).unwrap();
+        let mut bytes = std::fs::read(&kv).unwrap();
+        bytes[3] ^= 0x40;
+        std::fs::write(&kv, &bytes).unwrap();
+        assert_eq!(s.verified("p"), None, "one bit flipped");
+        std::fs::write(&kv, b"01234").unwrap();
+        assert_eq!(s.verified("p"), None, "truncated");
+        // Saved again, it is whole again; discarded, it is gone.
+        s.save("p", write_bytes(b"0123456789")).unwrap();
+        assert!(s.verified("p").is_some());
+        s.discard("p");
+        assert_eq!(s.verified("p"), None);
+    }
+
+    #[test]
+    fn a_failed_save_leaves_nothing_and_says_why() {
+        let (tmp, model) = setup();
+        let s = store(tmp.path(), &model, 2048);
+        let e = s
+            .save("p", |p| {
+                std::fs::write(p, b"half").unwrap();
+                Err("disk full".into())
+            })
+            .unwrap_err();
+        assert!(e.to_string().contains("disk full"), "{e}");
+        assert_eq!(s.verified("p"), None);
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1, "only the model file");
+    }
+}
