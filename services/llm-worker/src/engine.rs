@@ -5,7 +5,9 @@
 //! ends: the part before is the same for every request of a (situation,
 //! policy, correction) and its KV state is computed once, snapshotted
 //! (`state_seq_get`), and restored (`state_seq_set`) when that prefix comes
-//! back — or simply kept when the same prefix is asked twice in a row. When
+//! back — or simply kept when the same prefix is asked twice in a row (with
+//! `llm.prefix_cache`, the computed states are also written to disk and the
+//! next engine loads them instead of evaluating them: [`crate::prefix_store`]). When
 //! another prefix takes the KV, the snapshot is taken again with the last tail
 //! of the prefix it replaces, so it also holds that tail: a new tail is evaluated only from the first
 //! token where it differs from that one (a tail opens with the retrieved
@@ -370,8 +372,12 @@ impl LlamaEngine {
             }
             None => None,
         };
+        // The cache only saves time: a directory that cannot be made leaves
+        // the engine without it, not without the model.
         let store = match (&cfg.prefix_cache, &adapter) {
-            (Some(dir), None) => Some(PrefixStore::open(dir, model_path, cfg.context).map_err(llama)?),
+            (Some(dir), None) => PrefixStore::open(dir, model_path, cfg.context)
+                .inspect_err(|e| tracing::warn!(error = %e, "no prefix cache; every start evaluates the prefixes"))
+                .ok(),
             _ => None,
         };
         let model: &'static LlamaModel = Box::leak(Box::new(model));
@@ -837,6 +843,21 @@ mod tests {
         let mut c = real_engine_caching(Some(dir.path()));
         assert_eq!(c.warm(&p.prefix).unwrap(), Warmed::Computed, "a damaged state is not loaded");
         assert_eq!(real_engine_caching(Some(dir.path())).warm(&p.prefix).unwrap(), Warmed::Restored, "stored again");
+    }
+
+    /// A prefix cache that cannot be made (here: below a plain file) leaves
+    /// the engine without the cache, not without the model.
+    #[test]
+    fn an_unusable_prefix_cache_costs_the_cache_not_the_model() {
+        let _one = one_at_a_time();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a-file");
+        std::fs::write(&file, b"").unwrap();
+        let mut e = real_engine_caching(Some(&file.join("cache")));
+        let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning).remove(0);
+        let p = hybridnav_advice::prompt(&t, &[]);
+        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Computed);
+        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Kept);
     }
 
     /// A deadline that expires while the real model is generating: the engine
