@@ -114,4 +114,4 @@ firmware-qemu:
 
 clean:
 	$(CARGO) clean
-	rm -rf out firmware/board-wb55/target firmware/qemu/target
+	rm -rf out var/prefix-cache firmware/board-wb55/target firmware/qemu/target
