@@ -6,8 +6,10 @@
 //! policy, correction) and its KV state is computed once, snapshotted
 //! (`state_seq_get`), and restored (`state_seq_set`) when that prefix comes
 //! back — or simply kept when the same prefix is asked twice in a row (with
-//! `llm.prefix_cache`, the computed states are also written to disk and the
-//! next engine loads them instead of evaluating them: [`crate::prefix_store`]). When
+//! `llm.prefix_cache`, the states the warm-up computes are also written to
+//! disk, and the next engine loads them instead of evaluating them:
+//! [`crate::prefix_store`]; a prefix a request evaluated before the warm-up
+//! reached it is stored by the next start's warm-up). When
 //! another prefix takes the KV, the snapshot is taken again with the last tail
 //! of the prefix it replaces, so it also holds that tail: a new tail is evaluated only from the first
 //! token where it differs from that one (a tail opens with the retrieved
@@ -310,9 +312,10 @@ pub fn backend() -> Result<&'static LlamaBackend, EngineError> {
 impl LlamaEngine {
     /// Loads the stored state of `rendered` into sequence 0 and keeps it, if
     /// the prefix cache holds a whole file whose tokens are this prefix's.
-    /// Anything else — no file, a damaged one, one llama.cpp cannot read —
-    /// leaves the KV cache empty and returns false (and a file that failed
-    /// to load is removed, so it is computed and stored again).
+    /// Otherwise returns false: with no file, or one that fails its checksum,
+    /// before touching the KV cache (the next store overwrites a damaged
+    /// file); with one that llama.cpp cannot read or whose tokens differ,
+    /// after emptying the KV cache and removing the file.
     fn restore_stored(&mut self, rendered: &str) -> bool {
         let Some(store) = self.store.clone() else { return false };
         let Some(path) = store.verified(rendered) else { return false };
@@ -517,6 +520,13 @@ impl LlamaEngine {
                 return Ok((n, keep, true));
             }
             self.ctx.clear_kv_cache();
+        }
+        // A request that came before the warm-up reached its prefix: a stored
+        // state (a few ms) beats evaluating it (~1 s).
+        if self.restore_stored(rendered) {
+            let n = self.current.as_ref().map_or(0, |c| c.tokens);
+            self.hits += 1;
+            return Ok((n, 0, true));
         }
         self.misses += 1;
         let tokens = self.tokenize(rendered, true);
@@ -843,6 +853,33 @@ mod tests {
         let mut c = real_engine_caching(Some(dir.path()));
         assert_eq!(c.warm(&p.prefix).unwrap(), Warmed::Computed, "a damaged state is not loaded");
         assert_eq!(real_engine_caching(Some(dir.path())).warm(&p.prefix).unwrap(), Warmed::Restored, "stored again");
+
+        // A whole, checksummed file that holds another prefix's state (what a
+        // key collision would give) is not loaded either: its tokens differ.
+        // Here a longer prefix's file holds this shorter one's state, so that
+        // llama.cpp's own token-capacity check cannot be what refuses it.
+        let other = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning)
+            .into_iter()
+            .map(|t| hybridnav_advice::prompt(&t, &[]))
+            .max_by_key(|o| c.token_counts(&o.prefix, "").0)
+            .unwrap();
+        assert!(c.token_counts(&other.prefix, "").0 > c.token_counts(&p.prefix, "").0);
+        let store = c.store.clone().unwrap();
+        let (rendered, _) = c.render(&p.prefix, "");
+        let (other_rendered, _) = c.render(&other.prefix, "");
+        let this_kv = store.verified(&rendered).unwrap();
+        store.save(&other_rendered, |to| std::fs::copy(&this_kv, to).map(|_| ()).map_err(|e| e.to_string())).unwrap();
+        let mut f = real_engine_caching(Some(dir.path()));
+        assert_eq!(f.warm(&other.prefix).unwrap(), Warmed::Computed, "another prefix's tokens: not loaded");
+        assert_eq!(
+            real_engine_caching(Some(dir.path())).warm(&other.prefix).unwrap(),
+            Warmed::Restored,
+            "stored again"
+        );
+        // And a request that comes before the warm-up loads the stored state too.
+        let mut g = real_engine_caching(Some(dir.path()));
+        score(&mut g);
+        assert_eq!((g.hits, g.misses), (1, 0), "the request's prefix came from disk");
     }
 
     /// A prefix cache that cannot be made (here: below a plain file) leaves

@@ -6,29 +6,45 @@
 //! One file per rendered prefix, written by llama.cpp itself
 //! (`llama_state_seq_save_file`: its own header, the prefix's tokens, the KV
 //! state), named by a CRC-64 of what the state depends on — this module's
-//! format, the model file (canonical path, length, modification time), the
-//! context size and the rendered prefix text — so a changed model, context or
-//! prompt never finds an old file. Beside it a checksum file holds the KV
+//! format, the llama.cpp bindings' version (`llama-cpp-sys-2` in Cargo.lock,
+//! read by the build script), the model file (canonical path, length,
+//! modification and change times, inode), the context size and the rendered
+//! prefix text — so a changed model, library, context or prompt never finds
+//! an old file. Files of older identities are not removed (`make clean`
+//! removes the directory). Beside it a checksum file holds the KV
 //! file's length and CRC-64: a file damaged on disk, or one whose writer died
 //! half-way, fails the check and is computed again, never loaded. llama.cpp's
 //! own loader checks the shape (layers, KV size) and the engine compares the
 //! stored tokens with the prefix's, so a file from another llama.cpp build
 //! that it cannot read is also computed again.
 //!
-//! Files are written to a temporary name and renamed, so a reader sees a
-//! whole file or none; concurrent workers sharing a directory at worst both
-//! compute the same prefix.
+//! Files are written to a temporary name (unique per process and save) and
+//! renamed, so a reader sees a whole file or none; concurrent workers sharing
+//! a directory at worst both compute the same prefix. Temporary files left by
+//! a writer that died are removed when a store is opened an hour later.
 //!
 //! Hand-written because no crate does this: llama.cpp's state files are
 //! opaque, and what makes one stale is ours to say.
 
 use std::io::Write;
+use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
 /// Bumped when what a file holds or how its name is made changes.
 const FORMAT: &str = "hybridnav-prefix-kv-1";
 
 const CRC: crc::Crc<u64, crc::Table<16>> = crc::Crc::<u64, crc::Table<16>>::new(&crc::CRC_64_XZ);
+
+/// The llama.cpp bindings this worker was built with (build.rs).
+const LLAMA_CPP: &str = env!("HYBRIDNAV_LLAMA_CPP_SYS_VERSION");
+
+/// A temporary file older than this was left by a writer that died.
+const STALE_TMP: Duration = Duration::from_secs(3600);
+
+/// Makes temporary names unique within the process.
+static SAVES: AtomicU64 = AtomicU64::new(0);
 
 /// What went wrong with the store.
 #[derive(Debug, thiserror::Error)]
@@ -69,9 +85,19 @@ impl PrefixStore {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let canonical = model.canonicalize().map_err(io(model))?;
         let meta = std::fs::metadata(&canonical).map_err(io(model))?;
-        let mtime_ns =
-            meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos());
-        let identity = format!("{FORMAT}\n{}\n{}\n{mtime_ns}\nctx {context}\n", canonical.display(), meta.len());
+        // ctime too: a copy that keeps the modification time (`cp -p`) still
+        // changes it.
+        let identity = format!(
+            "{FORMAT}\nllama-cpp-sys-2 {LLAMA_CPP}\n{}\nlen {} mtime {}.{} ctime {}.{} ino {}\nctx {context}\n",
+            canonical.display(),
+            meta.len(),
+            meta.mtime(),
+            meta.mtime_nsec(),
+            meta.ctime(),
+            meta.ctime_nsec(),
+            meta.ino()
+        );
+        remove_stale_temporaries(dir);
         Ok(PrefixStore { dir: dir.to_path_buf(), identity })
     }
 
@@ -102,14 +128,15 @@ impl PrefixStore {
         write: impl FnOnce(&Path) -> Result<(), String>,
     ) -> Result<PathBuf, PrefixStoreError> {
         let (kv, sum) = self.paths(rendered);
-        let tmp = kv.with_extension(format!("kv.tmp-{}", std::process::id()));
+        let unique = format!("{}-{}", std::process::id(), SAVES.fetch_add(1, Ordering::Relaxed));
+        let tmp = kv.with_extension(format!("kv.tmp-{unique}"));
+        let sum_tmp = sum.with_extension(format!("sum.tmp-{unique}"));
         if let Err(why) = write(&tmp) {
             let _ = std::fs::remove_file(&tmp);
             return Err(PrefixStoreError::Save { path: tmp, why });
         }
         let result = (|| {
             let bytes = std::fs::read(&tmp).map_err(io(&tmp))?;
-            let sum_tmp = sum.with_extension(format!("sum.tmp-{}", std::process::id()));
             let mut f = std::fs::File::create(&sum_tmp).map_err(io(&sum_tmp))?;
             writeln!(f, "{}", checksum_line(&bytes)).map_err(io(&sum_tmp))?;
             // The KV file first: a reader between the two renames sees the new
@@ -118,6 +145,7 @@ impl PrefixStore {
             std::fs::rename(&sum_tmp, &sum).map_err(io(&sum))
         })();
         let _ = std::fs::remove_file(&tmp);
+        let _ = std::fs::remove_file(&sum_tmp);
         result.map(|()| kv)
     }
 
@@ -126,6 +154,17 @@ impl PrefixStore {
         let (kv, sum) = self.paths(rendered);
         let _ = std::fs::remove_file(sum);
         let _ = std::fs::remove_file(kv);
+    }
+}
+
+/// Removes the temporary files in `dir` that are older than [`STALE_TMP`].
+fn remove_stale_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let stale = e.metadata().ok().and_then(|m| m.modified().ok()).and_then(|t| t.elapsed().ok()) > Some(STALE_TMP);
+        if e.file_name().to_string_lossy().contains(".tmp-") && stale {
+            let _ = std::fs::remove_file(e.path());
+        }
     }
 }
 
@@ -162,8 +201,8 @@ mod tests {
         assert_eq!(std::fs::read(&kv).unwrap(), b"kv state of A");
         assert_eq!(s.verified("prefix B"), None);
         assert_eq!(store(&tmp.path().join("cache"), &model, 1024).verified("prefix A"), None, "other context");
-        // The model file changes (a new download): its states are stale.
-        std::fs::write(&model, b"another model, longer than the first").unwrap();
+        // The model file is written again, same length: its states are stale.
+        std::fs::write(&model, b"not really a mode1").unwrap();
         assert_eq!(store(&tmp.path().join("cache"), &model, 2048).verified("prefix A"), None, "other model");
         // No temporary file is left behind.
         let names: Vec<_> =
@@ -202,5 +241,22 @@ mod tests {
         assert!(e.to_string().contains("disk full"), "{e}");
         assert_eq!(s.verified("p"), None);
         assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1, "only the model file");
+    }
+
+    #[test]
+    fn a_writer_that_died_leaves_temporaries_that_a_later_open_removes() {
+        let (tmp, model) = setup();
+        let dir = tmp.path().join("cache");
+        let s = store(&dir, &model, 2048);
+        s.save("p", write_bytes(b"whole")).unwrap();
+        let (old, fresh) = (dir.join("0123.kv.tmp-1-0"), dir.join("0123.kv.tmp-2-0"));
+        std::fs::write(&old, b"half").unwrap();
+        std::fs::write(&fresh, b"being written").unwrap();
+        let two_hours_ago = std::time::SystemTime::now() - Duration::from_secs(7200);
+        std::fs::File::options().write(true).open(&old).unwrap().set_modified(two_hours_ago).unwrap();
+        let s = store(&dir, &model, 2048);
+        assert!(!old.exists(), "a stale temporary is removed");
+        assert!(fresh.exists(), "one another writer may still be writing is kept");
+        assert!(s.verified("p").is_some(), "stored states are kept");
     }
 }
