@@ -439,7 +439,9 @@ fn bench(
     only: Option<&str>,
 ) -> anyhow::Result<()> {
     let load = Instant::now();
-    let mut engine = LlamaEngine::load(Path::new(&cfg.llm.model), SYSTEM_PROMPT, engine_config(&cfg.llm))
+    // No prefix cache: "cold prefix" means evaluated, not loaded from disk.
+    let llm = LlmConfig { prefix_cache: String::new(), ..cfg.llm.clone() };
+    let mut engine = LlamaEngine::load(Path::new(&llm.model), SYSTEM_PROMPT, engine_config(&llm))
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let load_ms = load.elapsed().as_millis();
     let triggers: Vec<_> = [Policy::QLearning, Policy::Dqn]
