@@ -210,7 +210,7 @@ pub struct LlamaEngine {
     lora: Option<Lora>,
     /// Whether `score` applies the adapter ([`Engine::adapt`]).
     adapt: bool,
-    /// Prefix lookups that found a kept state.
+    /// Prefix lookups that found a kept or stored state.
     pub hits: u64,
     /// Prefix lookups that had to evaluate the prefix.
     pub misses: u64,
@@ -521,8 +521,8 @@ impl LlamaEngine {
             }
             self.ctx.clear_kv_cache();
         }
-        // A request that came before the warm-up reached its prefix: a stored
-        // state (a few ms) beats evaluating it (~1 s).
+        // A stored state (a few ms) beats evaluating the prefix (~1 s): at
+        // warm-up, and for a request that came before the warm-up reached it.
         if self.restore_stored(rendered) {
             let n = self.current.as_ref().map_or(0, |c| c.tokens);
             self.hits += 1;
@@ -762,10 +762,11 @@ impl Engine for LlamaEngine {
         if self.cache.contains_key(&rp) {
             return Ok(Warmed::Kept);
         }
-        if self.restore_stored(&rp) {
+        // Not kept, so `load_prefix` finds it on disk (cached) or evaluates it.
+        let (_, _, cached) = self.load_prefix(&rp, &[])?;
+        if cached {
             return Ok(Warmed::Restored);
         }
-        self.load_prefix(&rp, &[])?;
         self.store_current(&rp);
         Ok(Warmed::Computed)
     }

@@ -128,6 +128,12 @@ impl Stats {
             .sum()
     }
 
+    /// The engine's prefix lookups so far.
+    fn prefix_lookups(&self, e: &LlamaEngine) {
+        self.prefix_hits.store(e.hits, Ordering::Relaxed);
+        self.prefix_misses.store(e.misses, Ordering::Relaxed);
+    }
+
     fn snapshot(&self) -> Vec<(&'static str, u64)> {
         let g = |c: &AtomicU64| c.load(Ordering::Relaxed);
         vec![
@@ -271,8 +277,7 @@ fn inference(
                     }
                     Err(err) => warn!(error = %err, "prefix warm-up failed"),
                 }
-                stats.prefix_hits.store(e.hits, Ordering::Relaxed);
-                stats.prefix_misses.store(e.misses, Ordering::Relaxed);
+                stats.prefix_lookups(e);
             }
             continue;
         };
@@ -288,8 +293,7 @@ fn inference(
         }
         let d = decide(engine.as_mut().map(|e| e as &mut dyn Engine), &job.req, &llm, id);
         if let Some(e) = engine.as_ref() {
-            stats.prefix_hits.store(e.hits, Ordering::Relaxed);
-            stats.prefix_misses.store(e.misses, Ordering::Relaxed);
+            stats.prefix_lookups(e);
         }
         if let Some(g) = d.as_ref().and_then(|d| d.generation.as_ref()) {
             stats.model_runs.fetch_add(1, Ordering::Relaxed);
