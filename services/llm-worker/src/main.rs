@@ -543,12 +543,17 @@ fn bench(
     Ok(())
 }
 
+/// KV snapshots (3–10 MB each) get mappings of their own, so that a freed
+/// one leaves no resident hole ([`hybridnav_service::map_large_blocks`]).
+const MAPPED_BLOCK_BYTES: usize = 1 << 20;
+
 fn main() -> anyhow::Result<()> {
     hybridnav_service::private_files();
+    let mapped = hybridnav_service::map_large_blocks(MAPPED_BLOCK_BYTES);
     let cli = Cli::parse();
     let (cfg, source) = load_config(cli.config.as_deref())?;
     init_logging(&cfg.log, "llm-worker");
-    tracing::info!(config = %source, "configuration");
+    tracing::info!(config = %source, mapped_large_blocks = mapped, "configuration");
     let r = match cli.command.unwrap_or(Command::Run) {
         Command::Run => run(cfg),
         Command::Tokens => tokens(&cfg),

@@ -232,6 +232,33 @@ pub fn realtime_priority() -> u8 {
     }
 }
 
+/// Has the allocator serve every block of `bytes` or more with a mapping of
+/// its own, given back to the OS when the block is freed. Returns whether the
+/// allocator took the setting (only glibc's has it; elsewhere: false).
+///
+/// glibc does this by default, but raises the threshold (up to 32 MiB) each
+/// time such a block is freed; from then on multi-megabyte blocks come from
+/// the heap, and the holes they leave stay resident. The llm-worker takes and
+/// frees KV snapshots of 3–10 MB on every prefix switch: with the moving
+/// threshold its RSS swung between 273 and 295 MB over a 5-minute soak, with
+/// it fixed at 1 MiB it stays at 256–261 MB (docs/benchmarks.md *Soak*).
+///
+/// The one `libc` call: no crate wraps glibc's `mallopt`.
+pub fn map_large_blocks(bytes: usize) -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let Ok(bytes) = libc::c_int::try_from(bytes) else { return false };
+        // SAFETY: mallopt only sets an allocator parameter; it reads no memory
+        // of ours and is safe to call at any time.
+        unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, bytes) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        let _ = bytes;
+        false
+    }
+}
+
 /// Resident memory of this process in KiB (`memory-stats`: VmRSS on Linux),
 /// 0 when unknown.
 pub fn rss_kb() -> u64 {
