@@ -462,10 +462,21 @@ fn cmd_soak(a: soak::SoakArgs) -> anyhow::Result<bool> {
     }
     println!("{t}");
     if let (Some(first), Some(last)) = (r.samples.first(), r.samples.last()) {
-        let mut t = table(["process", "rss_start_kb", "rss_end_kb", "fds0", "fds1", "drops", "bounded"]);
+        let mut t = table([
+            "process",
+            "rss_start_kb",
+            "rss_end_kb",
+            "fds0",
+            "fds1",
+            "drops",
+            "peak_half1_kb",
+            "peak_half2_kb",
+            "bounded",
+        ]);
         for (name, e) in &last.processes {
             let s = first.processes.get(name);
             let fd = |x: Option<u64>| x.map_or("?".into(), |v| v.to_string());
+            let g = r.growth.get(name);
             t.add_row([
                 name.clone(),
                 s.map_or(0, |s| s.rss_kb).to_string(),
@@ -473,7 +484,9 @@ fn cmd_soak(a: soak::SoakArgs) -> anyhow::Result<bool> {
                 fd(s.and_then(|s| s.fds)),
                 fd(e.fds),
                 e.drops.to_string(),
-                r.growth.get(name).is_some_and(|g| g.bounded).to_string(),
+                g.map_or("?".into(), |g| g.rss_kb.0.to_string()),
+                g.map_or("?".into(), |g| g.rss_kb.1.to_string()),
+                g.is_some_and(|g| g.bounded).to_string(),
             ]);
         }
         println!("{t}");

@@ -12,7 +12,13 @@
 //! trigger was never answered, a service was restarted, or a service's memory
 //! or descriptors still grew over the run's second half (see
 //! [`growth_bounded`]): "nothing grows without bound" can only be judged over
-//! a finite run as "the second half grows less than a small margin".
+//! a finite run as "the second half's peak exceeds the first half's by less
+//! than a small margin". Peaks, not the middle and the last sample: the
+//! llm-worker's resident memory swings by ~20 MB as KV snapshots of several
+//! megabytes are taken and freed (2026-12-22, `loadgen soak --minutes 5
+//! --sample-s 15` on the VM: 273–295 MB after the first 15 s, no trend), so
+//! two single samples compare where the swing happened to be; a leak raises
+//! the peaks.
 
 use crate::latency::{Latencies, LatencySummary};
 use crate::replay::{self, Answers, Ingestion};
@@ -70,7 +76,7 @@ pub struct ProcessSample {
 }
 
 /// The set at one moment, and the window since the previous sample.
-#[derive(Serialize, Clone, Debug)]
+#[derive(Serialize, Clone, Debug, Default)]
 pub struct Sample {
     /// Seconds since the soak started.
     pub t_s: f64,
@@ -101,9 +107,10 @@ pub struct Sample {
 /// Growth of one process over the run's second half.
 #[derive(Serialize, Clone, Debug, PartialEq)]
 pub struct Growth {
-    /// RSS at the middle sample and at the last, KiB.
+    /// Highest RSS in the first half of the samples (up to and including the
+    /// middle one) and in the second half, KiB.
     pub rss_kb: (u64, u64),
-    /// Descriptors at the middle sample and at the last.
+    /// Most descriptors in the first half and in the second.
     pub fds: (Option<u64>, Option<u64>),
     /// Within the margins of [`growth_bounded`].
     pub bounded: bool,
@@ -131,16 +138,25 @@ pub struct SoakReport {
 }
 
 /// Whether a process's memory and descriptors stayed put over the run's
-/// second half: RSS grew by at most 5 % or 4 MiB (whichever is larger; the
-/// allocator and SQLite's page cache settle in steps), descriptors by at most 2.
-pub fn growth_bounded(mid: &ProcessSample, last: &ProcessSample) -> Growth {
-    let rss_margin = (mid.rss_kb / 20).max(4096);
-    let rss_ok = last.rss_kb <= mid.rss_kb + rss_margin;
-    let fds_ok = match (mid.fds, last.fds) {
+/// second half, given one process's samples of the first half (`first`, up
+/// to and including the middle sample) and of the second (`second`): the
+/// second half's highest RSS is at most 5 % or 4 MiB (whichever is larger;
+/// the allocator and SQLite's page cache settle in steps) above the first
+/// half's, its most descriptors at most 2 above. With either half empty
+/// there is nothing to compare, and it is bounded.
+pub fn growth_bounded(first: &[&ProcessSample], second: &[&ProcessSample]) -> Growth {
+    let rss = |h: &[&ProcessSample]| h.iter().map(|p| p.rss_kb).max();
+    let fds = |h: &[&ProcessSample]| h.iter().filter_map(|p| p.fds).max();
+    let rss_ok = match (rss(first), rss(second)) {
+        (Some(a), Some(b)) => b <= a + (a / 20).max(4096),
+        _ => true,
+    };
+    let fds_ok = match (fds(first), fds(second)) {
         (Some(a), Some(b)) => b <= a + 2,
         _ => true,
     };
-    Growth { rss_kb: (mid.rss_kb, last.rss_kb), fds: (mid.fds, last.fds), bounded: rss_ok && fds_ok }
+    let (rss_first, rss_second) = (rss(first).unwrap_or(0), rss(second).unwrap_or(0));
+    Growth { rss_kb: (rss_first, rss_second), fds: (fds(first), fds(second)), bounded: rss_ok && fds_ok }
 }
 
 fn fds_of(pid: u32) -> Option<u64> {
@@ -232,12 +248,20 @@ fn sample(
     })
 }
 
-/// The second half's growth per process (between the middle and the last sample).
+/// One process's samples in `half`.
+fn of<'a>(half: &'a [Sample], name: &str) -> Vec<&'a ProcessSample> {
+    half.iter().filter_map(|s| s.processes.get(name)).collect()
+}
+
+/// The second half's growth per process: the samples up to and including
+/// the middle one against those after it.
 fn growth(samples: &[Sample]) -> BTreeMap<String, Growth> {
-    let (Some(mid), Some(last)) = (samples.get(samples.len() / 2), samples.last()) else { return BTreeMap::new() };
-    mid.processes
+    let (first, second) = samples.split_at((samples.len() / 2 + 1).min(samples.len()));
+    PROCESSES
         .iter()
-        .filter_map(|(name, a)| Some((name.clone(), growth_bounded(a, last.processes.get(name)?))))
+        .map(|&name| (name, of(first, name), of(second, name)))
+        .filter(|(_, a, b)| !a.is_empty() && !b.is_empty())
+        .map(|(name, a, b)| (name.to_string(), growth_bounded(&a, &b)))
         .collect()
 }
 
@@ -341,13 +365,47 @@ mod tests {
         ProcessSample { pid: 1, rss_kb, fds: Some(fds), drops: 0 }
     }
 
+    fn bounded(first: &[ProcessSample], second: &[ProcessSample]) -> bool {
+        growth_bounded(&first.iter().collect::<Vec<_>>(), &second.iter().collect::<Vec<_>>()).bounded
+    }
+
     #[test]
     fn growth_within_the_margins_is_bounded_and_beyond_them_is_not() {
-        assert!(growth_bounded(&p(200_000, 20), &p(209_000, 22)).bounded, "4.5 % and two descriptors");
-        assert!(!growth_bounded(&p(200_000, 20), &p(211_000, 20)).bounded, "5.5 % of RSS");
-        assert!(growth_bounded(&p(12_000, 9), &p(16_000, 9)).bounded, "4 MiB on a small process");
-        assert!(!growth_bounded(&p(12_000, 9), &p(16_200, 9)).bounded);
-        assert!(!growth_bounded(&p(12_000, 9), &p(12_000, 12)).bounded, "a leaked descriptor or three");
-        assert!(growth_bounded(&p(12_000, 9), &p(11_000, 8)).bounded, "shrinking is fine");
+        assert!(bounded(&[p(200_000, 20)], &[p(209_000, 22)]), "4.5 % and two descriptors");
+        assert!(!bounded(&[p(200_000, 20)], &[p(211_000, 20)]), "5.5 % of RSS");
+        assert!(bounded(&[p(12_000, 9)], &[p(16_000, 9)]), "4 MiB on a small process");
+        assert!(!bounded(&[p(12_000, 9)], &[p(16_200, 9)]));
+        assert!(!bounded(&[p(12_000, 9)], &[p(12_000, 12)]), "a leaked descriptor or three");
+        assert!(bounded(&[p(12_000, 9)], &[p(11_000, 8)]), "shrinking is fine");
+        assert!(bounded(&[], &[p(12_000, 9)]) && bounded(&[p(12_000, 9)], &[]), "nothing to compare");
+    }
+
+    /// The llm-worker's swing, as the 5-minute soak of 2026-12-22 sampled it
+    /// (a dip to 273 MB at the middle sample, 288 MB at the last: the old
+    /// middle-against-last check called that growth); a leak that lifts
+    /// every sample of the second half is still caught.
+    #[test]
+    fn a_swing_is_not_growth_but_a_rising_peak_is() {
+        let first = [250_000, 281_700, 291_300, 285_000, 273_300].map(|kb| p(kb, 77));
+        let swing = [279_700, 292_300, 289_400, 294_700, 288_500].map(|kb| p(kb, 77));
+        assert!(bounded(&first, &swing));
+        let leak = swing.clone().map(|s| p(s.rss_kb + 12_000, 77));
+        assert!(!bounded(&first, &leak), "second half 12 MB higher throughout");
+        let fd_leak = [p(280_000, 77), p(280_000, 80)];
+        assert!(!bounded(&first, &fd_leak));
+    }
+
+    #[test]
+    fn the_halves_split_at_the_middle_sample() {
+        let sample = |kb: u64| Sample {
+            processes: [("llm-worker".to_string(), p(kb, 9))].into_iter().collect(),
+            ..Sample::default()
+        };
+        let g = growth(&[sample(100_000), sample(300_000), sample(280_000), sample(310_000)]);
+        assert_eq!(g["llm-worker"].rss_kb, (300_000, 310_000));
+        assert!(g["llm-worker"].bounded);
+        let g = growth(&[sample(100_000), sample(120_000), sample(300_000)]);
+        assert_eq!(g["llm-worker"].rss_kb, (120_000, 300_000));
+        assert!(!g["llm-worker"].bounded);
     }
 }
