@@ -170,6 +170,7 @@ fn main() -> anyhow::Result<()> {
         max_tokens: 48,
         lora: None,
         prefix_cache: None,
+        prefix_cache_mb: 0,
     };
     let engine = LlamaEngine::load(&a.model, SYSTEM_PROMPT, cfg).context("loading the model")?;
     let mut probe = Probe::load(&a.model, 2048, a.threads).context("loading the model's probe")?;

@@ -72,6 +72,10 @@ pub struct EngineConfig {
     /// used with a LoRA adapter: a prefix's state then depends on whether the
     /// adapter was applied when it was evaluated.
     pub prefix_cache: Option<std::path::PathBuf>,
+    /// The most the prefix cache may take on disk, MiB (0: no limit); cut
+    /// back to it, least recently used first, when the engine loads
+    /// ([`crate::prefix_store::prune`]).
+    pub prefix_cache_mb: u64,
 }
 
 /// How [`Engine::warm`] made a prefix warm.
@@ -379,6 +383,17 @@ impl LlamaEngine {
         // the engine without it, not without the model.
         let store = match (&cfg.prefix_cache, &adapter) {
             (Some(dir), None) => PrefixStore::open(dir, model_path, cfg.context)
+                .inspect(|_| {
+                    let p = crate::prefix_store::prune(dir, cfg.prefix_cache_mb << 20);
+                    if p.states > 0 {
+                        tracing::info!(
+                            removed = p.states,
+                            removed_bytes = p.bytes,
+                            kept_bytes = p.kept_bytes,
+                            "prefix cache cut back to llm.prefix_cache_mb"
+                        );
+                    }
+                })
                 .inspect_err(|e| tracing::warn!(error = %e, "no prefix cache; every start evaluates the prefixes"))
                 .ok(),
             _ => None,
@@ -800,15 +815,36 @@ mod tests {
     }
 
     fn real_engine_caching(prefix_cache: Option<&Path>) -> LlamaEngine {
+        real_engine_caching_at_most(prefix_cache, 64)
+    }
+
+    fn real_engine_caching_at_most(prefix_cache: Option<&Path>, prefix_cache_mb: u64) -> LlamaEngine {
         let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/SmolLM2-135M-Instruct.Q4_1.gguf");
         assert!(model.is_file(), "{} missing: make model", model.display());
         let prefix_cache = prefix_cache.map(Path::to_path_buf);
-        LlamaEngine::load(
-            &model,
-            hybridnav_advice::SYSTEM_PROMPT,
-            EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None, prefix_cache },
-        )
-        .unwrap()
+        let cfg = EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None, prefix_cache, prefix_cache_mb };
+        LlamaEngine::load(&model, hybridnav_advice::SYSTEM_PROMPT, cfg).unwrap()
+    }
+
+    /// Loading the engine cuts the prefix cache back to its limit: an old
+    /// state beyond it (here a stand-in of another model's) is removed, and
+    /// a state stored after it (one prefix, ~3.5 MB) is kept by the next load.
+    #[test]
+    fn loading_cuts_the_prefix_cache_back_to_its_limit() {
+        let _one = one_at_a_time();
+        let dir = tempfile::tempdir().unwrap();
+        let old = dir.path().join("00000000000000ff.kv");
+        std::fs::write(&old, vec![7u8; 9 << 20]).unwrap();
+        std::fs::write(old.with_extension("sum"), b"9437184 0\n").unwrap();
+        let a_day_ago = std::time::SystemTime::now() - Duration::from_secs(86_400);
+        std::fs::File::options().write(true).open(&old).unwrap().set_modified(a_day_ago).unwrap();
+        let mut e = real_engine_caching_at_most(Some(dir.path()), 8);
+        assert!(!old.exists() && !old.with_extension("sum").exists(), "9 MiB against a limit of 8");
+        let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning).remove(0);
+        let p = hybridnav_advice::prompt(&t, &[]);
+        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Computed);
+        let mut e = real_engine_caching_at_most(Some(dir.path()), 8);
+        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Restored, "the state stored after the cut is kept");
     }
 
     /// A prefix evaluated once is stored; the next engine (a restarted

@@ -174,6 +174,7 @@ fn engine_config(cfg: &LlmConfig) -> EngineConfig {
         max_tokens: cfg.max_tokens,
         lora: (!cfg.lora.is_empty()).then(|| (PathBuf::from(&cfg.lora), cfg.lora_scale)),
         prefix_cache: (!cfg.prefix_cache.is_empty()).then(|| PathBuf::from(&cfg.prefix_cache)),
+        prefix_cache_mb: cfg.prefix_cache_mb,
     }
 }
 

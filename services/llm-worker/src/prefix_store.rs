@@ -10,8 +10,11 @@
 //! read by the build script), the model file (canonical path, length,
 //! modification and change times, inode), the context size and the rendered
 //! prefix text — so a changed model, library, context or prompt never finds
-//! an old file. Files of older identities are not removed (`make clean`
-//! removes the directory). Beside it a checksum file holds the KV
+//! an old file. Those old files stay until [`prune`] removes them: when a
+//! store is opened, the directory is cut back to `llm.prefix_cache_mb`,
+//! least recently used first (a file's modification time is set when it is
+//! loaded, so the states in use stay; an upgrade's or another prompt's are
+//! the ones that go). Beside it a checksum file holds the KV
 //! file's length and CRC-64: a file damaged on disk, or one whose writer died
 //! half-way, fails the check and is computed again, never loaded. llama.cpp's
 //! own loader checks the shape (layers, KV size) and the engine compares the
@@ -112,11 +115,18 @@ impl PrefixStore {
 
     /// The KV file of `rendered`, if one is stored whole: its checksum file
     /// names its length and CRC-64 and the file has them.
+    /// Marks it used ([`prune`] removes the least recently used first).
     pub fn verified(&self, rendered: &str) -> Option<PathBuf> {
         let (kv, sum) = self.paths(rendered);
         let expected = std::fs::read_to_string(&sum).ok()?;
         let bytes = std::fs::read(&kv).ok()?;
-        (expected.trim() == checksum_line(&bytes)).then_some(kv)
+        if expected.trim() != checksum_line(&bytes) {
+            return None;
+        }
+        // Best effort: a file that cannot be marked is only pruned sooner.
+        let now = std::time::SystemTime::now();
+        let _ = std::fs::File::options().write(true).open(&kv).and_then(|f| f.set_modified(now));
+        Some(kv)
     }
 
     /// Stores the state of `rendered`: `write` writes it to the path it is
@@ -155,6 +165,57 @@ impl PrefixStore {
         let _ = std::fs::remove_file(sum);
         let _ = std::fs::remove_file(kv);
     }
+}
+
+/// What [`prune`] removed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Pruned {
+    /// Stored states removed (a KV file and its checksum file each).
+    pub states: usize,
+    /// Bytes they took.
+    pub bytes: u64,
+    /// Bytes the states left in the directory take.
+    pub kept_bytes: u64,
+}
+
+/// Cuts the stored states in `dir` back to at most `max_bytes` (0: no
+/// limit), removing the least recently used — oldest modification time of
+/// the KV file, which [`PrefixStore::verified`] renews — first. Checksum
+/// files without their KV file are removed too. Files another worker is
+/// reading as they go cost it a recomputation, nothing else (the engine
+/// compares what it loaded).
+pub fn prune(dir: &Path, max_bytes: u64) -> Pruned {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Pruned::default() };
+    let mut states = Vec::new();
+    for e in entries.flatten() {
+        let path = e.path();
+        match path.extension().and_then(|x| x.to_str()) {
+            Some("kv") => {
+                let Ok(meta) = e.metadata() else { continue };
+                let sum = path.with_extension("sum");
+                let sum_len = std::fs::metadata(&sum).map_or(0, |m| m.len());
+                let used = meta.modified().unwrap_or(std::time::UNIX_EPOCH);
+                states.push((used, meta.len() + sum_len, path));
+            }
+            Some("sum") if !path.with_extension("kv").exists() => {
+                let _ = std::fs::remove_file(&path);
+            }
+            _ => {}
+        }
+    }
+    states.sort_by_key(|s| std::cmp::Reverse(s.0));
+    let mut pruned = Pruned::default();
+    for (_, bytes, kv) in states {
+        if max_bytes == 0 || pruned.kept_bytes + bytes <= max_bytes {
+            pruned.kept_bytes += bytes;
+            continue;
+        }
+        let _ = std::fs::remove_file(kv.with_extension("sum"));
+        let _ = std::fs::remove_file(&kv);
+        pruned.states += 1;
+        pruned.bytes += bytes;
+    }
+    pruned
 }
 
 /// Removes the temporary files in `dir` that are older than [`STALE_TMP`].
@@ -241,6 +302,39 @@ mod tests {
         assert!(e.to_string().contains("disk full"), "{e}");
         assert_eq!(s.verified("p"), None);
         assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1, "only the model file");
+    }
+
+    /// Sets `path`'s modification time to `secs` seconds ago.
+    fn aged(path: &Path, secs: u64) {
+        let t = std::time::SystemTime::now() - Duration::from_secs(secs);
+        std::fs::File::options().write(true).open(path).unwrap().set_modified(t).unwrap();
+    }
+
+    #[test]
+    fn pruning_keeps_the_most_recently_used_states_within_the_limit() {
+        let (tmp, model) = setup();
+        let dir = tmp.path().join("cache");
+        let s = store(&dir, &model, 2048);
+        let a = s.save("A", write_bytes(&[1; 1000])).unwrap();
+        let b = s.save("B", write_bytes(&[2; 1000])).unwrap();
+        let c = s.save("C", write_bytes(&[3; 1000])).unwrap();
+        // Written in the order A, B, C long ago; then A is loaded again.
+        aged(&a, 300);
+        aged(&b, 200);
+        aged(&c, 100);
+        assert!(s.verified("A").is_some());
+        std::fs::write(dir.join("0123456789abcdef.sum"), b"orphan").unwrap();
+        let each = std::fs::metadata(&a).unwrap().len() + std::fs::metadata(a.with_extension("sum")).unwrap().len();
+        assert_eq!(prune(&dir, 0), Pruned { states: 0, bytes: 0, kept_bytes: 3 * each }, "no limit");
+        assert!(!dir.join("0123456789abcdef.sum").exists(), "a checksum without its state goes");
+        assert_eq!(prune(&dir, 2 * each + 10), Pruned { states: 1, bytes: each, kept_bytes: 2 * each });
+        assert!(s.verified("A").is_some(), "the one just used stays");
+        assert!(s.verified("C").is_some(), "the newest stays");
+        assert!(
+            s.verified("B").is_none() && !b.exists() && !b.with_extension("sum").exists(),
+            "B was used longest ago"
+        );
+        assert_eq!(prune(&dir, 1).states, 2, "a limit below one state keeps none");
     }
 
     #[test]

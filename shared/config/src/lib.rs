@@ -198,6 +198,11 @@ pub struct LlmConfig {
     /// 3–4 MB per prefix, ~0.1 GB for all of SmolLM2's). Not used with a
     /// LoRA adapter. Default `var/prefix-cache`; empty: off.
     pub prefix_cache: String,
+    /// The most `prefix_cache` may take on disk, MiB; when the worker starts
+    /// it removes the least recently used states beyond it (those of an
+    /// older model, prompt or build). Default 256 (two or three sets of
+    /// SmolLM2's); 0: no limit.
+    pub prefix_cache_mb: u64,
 }
 
 /// The rule-based advisor's AdaptiveSpeed answers at high, medium and low
@@ -259,6 +264,7 @@ impl Default for LlmConfig {
                 .map(String::from)
                 .to_vec(),
             prefix_cache: "var/prefix-cache".into(),
+            prefix_cache_mb: 256,
         }
     }
 }
