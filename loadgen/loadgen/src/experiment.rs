@@ -233,8 +233,10 @@ pub struct Cell {
     pub episode_return: Option<Estimate>,
     /// Advice: model / fallback / provisional rules.
     pub advice: (u64, u64, u64),
-    /// Model-answer latency p50 / p99 over maps, µs (trigger-to-final with
-    /// anytime advice, else trigger-to-advice; max over maps).
+    /// Final-answer latency p50 / p99 over maps, µs (trigger-to-final with
+    /// anytime advice, else trigger-to-advice; max over maps): every final
+    /// answer, the model's and the fallback's — what the model's pipeline
+    /// costs, not only the answers it won.
     pub model_latency_us: (u64, u64),
     /// Trigger-to-first-answer p50 / p99, µs (max over maps).
     pub trigger_to_advice_us: (u64, u64),
@@ -901,7 +903,7 @@ fn markdown(
                 let h = c.hits;
                 format!("{} ({}) / {} of {}", h.mover, h.mover_side, h.unseen, h.mover + h.obstacle)
             }),
-            ("advice model / fallback / provisional; model p50 / p99", |c, _| {
+            ("advice model / fallback / provisional; final answer p50 / p99", |c, _| {
                 if c.advice == (0, 0, 0) {
                     "–".into()
                 } else {
@@ -945,7 +947,7 @@ fn markdown(
     let ablations: Vec<(&String, &Cell)> = cells.iter().filter(|(k, _)| k.matches('/').count() == 2).collect();
     if !ablations.is_empty() {
         let _ = writeln!(md, "\n### Ablations (Q+LLM with one lever removed)\n");
-        let _ = writeln!(md, "| cell | episodes | success | collision | model p50 ms |");
+        let _ = writeln!(md, "| cell | episodes | success | collision | final answer p50 ms |");
         let _ = writeln!(md, "|---|---|---|---|---|");
         for (k, c) in ablations {
             let _ = writeln!(
