@@ -194,121 +194,147 @@ struct VizArgs {
     map: Option<PathBuf>,
 }
 
-fn up(cfg: &Config, config: Option<&Path>, port: Option<String>, viz: Option<VizArgs>) -> anyhow::Result<()> {
-    let shutdown = Shutdown::install()?;
-    let dir = bin_dir(cfg)?;
-    let bus = Bus::open("hybridnav", &cfg.bus).context("cannot join the bus")?;
-    let mut health = Health::new(&bus, "hybridnav", Duration::from_millis(cfg.bus.heartbeat_ms))?;
-    let beats: Subscriber<topic::Heartbeat> = bus.subscriber()?;
-    let hang = Duration::from_millis(cfg.supervisor.hang_timeout_ms);
-    let grace = Duration::from_millis(cfg.supervisor.startup_grace_ms);
-    let min = Duration::from_millis(cfg.supervisor.restart_min_ms);
-    let max = Duration::from_millis(cfg.supervisor.restart_max_ms);
-    let stable = Duration::from_millis(cfg.supervisor.stable_after_ms);
-    let mut set: Vec<Managed> = SERVICES
-        .iter()
-        .chain(viz.is_some().then_some(&VIZ))
-        .map(|name| {
-            let mut args = Vec::new();
-            if let Some(c) = config {
-                args.extend(["--config".to_string(), c.display().to_string()]);
-            }
-            if *name == "serial-ingress"
-                && let Some(p) = &port
-            {
-                args.extend(["--port".to_string(), p.clone()]);
-            }
-            if *name == VIZ
-                && let Some(b) = &viz
-            {
-                args.extend(["--bind".to_string(), b.bind.clone()]);
-                if let Some(m) = &b.map {
-                    args.extend(["--map".to_string(), m.display().to_string()]);
-                }
-            }
-            Managed {
-                name,
-                args,
-                child: None,
-                started: Instant::now(),
-                restart_at: None,
-                delay: min,
-                restarts: 0,
-                last_beat: None,
-                hangs: 0,
-                killed: false,
-            }
-        })
-        .collect();
-    info!(bin_dir = %dir.display(), namespace = %cfg.bus.namespace, "hybridnav up");
-    for m in &mut set {
-        spawn(&dir, m);
-    }
-    while !shutdown.requested() {
-        std::thread::sleep(Duration::from_millis(50));
-        let now = Instant::now();
-        let _ = beats.drain(|_, h| {
-            if let Some(m) = set.iter_mut().find(|m| m.name == h.service())
-                && m.child.as_ref().is_some_and(|c| c.id() == h.pid)
-            {
-                m.last_beat = Some(now);
-            }
-        });
-        for m in &mut set {
-            if m.hung(hang, grace, now)
-                && let Some(c) = m.child.as_mut()
-            {
-                m.hangs += 1;
-                m.killed = true;
-                warn!(
-                    service = m.name,
-                    pid = c.id(),
-                    silent_ms = hang.as_millis() as u64,
-                    "service hung (no heartbeats); killing it"
-                );
-                let _ = c.kill();
-            }
-            if let Some(c) = m.child.as_mut() {
-                match c.try_wait() {
-                    Ok(Some(status)) => {
-                        let ran = m.started.elapsed();
-                        m.delay = if ran >= stable { min } else { (m.delay * 2).min(max) };
-                        warn!(service = m.name, %status, ran_ms = ran.as_millis() as u64, restart_in_ms = m.delay.as_millis() as u64, "service died");
-                        m.child = None;
-                        m.restart_at = Some(Instant::now() + m.delay);
-                    }
-                    Ok(None) => {}
-                    Err(e) => warn!(service = m.name, error = %e, "cannot poll child"),
-                }
-            }
-            if m.child.is_none() && m.restart_at.is_some_and(|t| Instant::now() >= t) {
-                m.restarts += 1;
-                spawn(&dir, m);
-            }
-        }
-        if health.due() {
-            let counters: Vec<(&str, u64)> = set.iter().map(|m| (m.name, m.restarts)).collect();
-            // Restarts by service (what `loadgen replay` sums), and hangs killed.
-            let hangs: u64 = set.iter().map(|m| m.hangs).sum();
-            let mut counters = counters;
-            counters.push(("hangs", hangs));
-            health.beat(state::OK, &counters);
+/// When a service counts as hung, and how soon a dead one is started again
+/// (`[supervisor]`).
+struct RestartPolicy {
+    /// No heartbeat for this long: hung (0: never).
+    hang: Duration,
+    /// Extra time before a fresh process's first heartbeat.
+    grace: Duration,
+    /// The first restart delay.
+    min: Duration,
+    /// The most the delay doubles to while a service keeps dying early.
+    max: Duration,
+    /// A process that ran this long restarts after `min` again.
+    stable: Duration,
+}
+
+impl RestartPolicy {
+    fn of(cfg: &Config) -> RestartPolicy {
+        let ms = Duration::from_millis;
+        let s = &cfg.supervisor;
+        RestartPolicy {
+            hang: ms(s.hang_timeout_ms),
+            grace: ms(s.startup_grace_ms),
+            min: ms(s.restart_min_ms),
+            max: ms(s.restart_max_ms),
+            stable: ms(s.stable_after_ms),
         }
     }
-    info!("stopping the service set");
-    health.beat(state::STOPPING, &[]);
-    for m in &set {
+}
+
+impl Managed {
+    /// A service not started yet, with its command line.
+    fn new(
+        name: &'static str,
+        config: Option<&Path>,
+        port: Option<&str>,
+        viz: Option<&VizArgs>,
+        delay: Duration,
+    ) -> Managed {
+        let mut args = Vec::new();
+        if let Some(c) = config {
+            args.extend(["--config".to_string(), c.display().to_string()]);
+        }
+        if name == "serial-ingress"
+            && let Some(p) = port
+        {
+            args.extend(["--port".to_string(), p.to_string()]);
+        }
+        if name == VIZ
+            && let Some(b) = viz
+        {
+            args.extend(["--bind".to_string(), b.bind.clone()]);
+            if let Some(m) = &b.map {
+                args.extend(["--map".to_string(), m.display().to_string()]);
+            }
+        }
+        Managed {
+            name,
+            args,
+            child: None,
+            started: Instant::now(),
+            restart_at: None,
+            delay,
+            restarts: 0,
+            last_beat: None,
+            hangs: 0,
+            killed: false,
+        }
+    }
+
+    /// One supervision round for this service: kills it if it hung, reaps
+    /// it if it died (doubling the restart delay unless it ran `stable`),
+    /// and starts it again once the delay has passed.
+    fn tend(&mut self, dir: &Path, policy: &RestartPolicy, now: Instant) {
+        if self.hung(policy.hang, policy.grace, now)
+            && let Some(c) = self.child.as_mut()
+        {
+            self.hangs += 1;
+            self.killed = true;
+            warn!(
+                service = self.name,
+                pid = c.id(),
+                silent_ms = policy.hang.as_millis() as u64,
+                "service hung (no heartbeats); killing it"
+            );
+            let _ = c.kill();
+        }
+        if let Some(c) = self.child.as_mut() {
+            match c.try_wait() {
+                Ok(Some(status)) => {
+                    let ran = self.started.elapsed();
+                    self.delay = if ran >= policy.stable { policy.min } else { (self.delay * 2).min(policy.max) };
+                    warn!(service = self.name, %status, ran_ms = ran.as_millis() as u64, restart_in_ms = self.delay.as_millis() as u64, "service died");
+                    self.child = None;
+                    self.restart_at = Some(Instant::now() + self.delay);
+                }
+                Ok(None) => {}
+                Err(e) => warn!(service = self.name, error = %e, "cannot poll child"),
+            }
+        }
+        if self.child.is_none() && self.restart_at.is_some_and(|t| Instant::now() >= t) {
+            self.restarts += 1;
+            spawn(dir, self);
+        }
+    }
+}
+
+/// Notes the heartbeats of the set's current processes (one from a process
+/// that was replaced does not count).
+fn note_heartbeats(beats: &Subscriber<topic::Heartbeat>, set: &mut [Managed], now: Instant) {
+    let _ = beats.drain(|_, h| {
+        if let Some(m) = set.iter_mut().find(|m| m.name == h.service())
+            && m.child.as_ref().is_some_and(|c| c.id() == h.pid)
+        {
+            m.last_beat = Some(now);
+        }
+    });
+}
+
+/// The supervisor's heartbeat counters: restarts by service (what `loadgen
+/// replay` sums), and hangs killed.
+fn supervisor_counters(set: &[Managed]) -> Vec<(&'static str, u64)> {
+    let mut counters: Vec<(&str, u64)> = set.iter().map(|m| (m.name, m.restarts)).collect();
+    counters.push(("hangs", set.iter().map(|m| m.hangs).sum()));
+    counters
+}
+
+/// Asks every running service to stop (SIGTERM), waits up to `timeout` for
+/// them, kills what is still running, and reaps all.
+fn stop_all(set: &mut [Managed], timeout: Duration) {
+    for m in set.iter() {
         if let Some(c) = &m.child {
             let _ = kill(Pid::from_raw(c.id() as i32), Signal::SIGTERM);
         }
     }
-    let deadline = Instant::now() + Duration::from_millis(cfg.supervisor.stop_timeout_ms);
+    let deadline = Instant::now() + timeout;
     while Instant::now() < deadline
         && set.iter_mut().any(|m| m.child.as_mut().is_some_and(|c| matches!(c.try_wait(), Ok(None))))
     {
         std::thread::sleep(Duration::from_millis(20));
     }
-    for m in &mut set {
+    for m in set.iter_mut() {
         if let Some(c) = m.child.as_mut() {
             if matches!(c.try_wait(), Ok(None)) {
                 warn!(service = m.name, "did not stop in time; killing");
@@ -317,6 +343,38 @@ fn up(cfg: &Config, config: Option<&Path>, port: Option<String>, viz: Option<Viz
             let _ = c.wait();
         }
     }
+}
+
+fn up(cfg: &Config, config: Option<&Path>, port: Option<String>, viz: Option<VizArgs>) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install()?;
+    let dir = bin_dir(cfg)?;
+    let bus = Bus::open("hybridnav", &cfg.bus).context("cannot join the bus")?;
+    let mut health = Health::new(&bus, "hybridnav", Duration::from_millis(cfg.bus.heartbeat_ms))?;
+    let beats: Subscriber<topic::Heartbeat> = bus.subscriber()?;
+    let policy = RestartPolicy::of(cfg);
+    let mut set: Vec<Managed> = SERVICES
+        .iter()
+        .chain(viz.is_some().then_some(&VIZ))
+        .map(|name| Managed::new(name, config, port.as_deref(), viz.as_ref(), policy.min))
+        .collect();
+    info!(bin_dir = %dir.display(), namespace = %cfg.bus.namespace, "hybridnav up");
+    for m in &mut set {
+        spawn(&dir, m);
+    }
+    while !shutdown.requested() {
+        std::thread::sleep(Duration::from_millis(50));
+        let now = Instant::now();
+        note_heartbeats(&beats, &mut set, now);
+        for m in &mut set {
+            m.tend(&dir, &policy, now);
+        }
+        if health.due() {
+            health.beat(state::OK, &supervisor_counters(&set));
+        }
+    }
+    info!("stopping the service set");
+    health.beat(state::STOPPING, &[]);
+    stop_all(&mut set, Duration::from_millis(cfg.supervisor.stop_timeout_ms));
     info!("all services stopped");
     Ok(())
 }
