@@ -101,6 +101,27 @@ struct Ingress {
 }
 
 impl Ingress {
+    /// The ingress's publishers and advice subscriber on `bus`, not connected
+    /// to a port yet.
+    fn new(bus: &Bus, cfg: &Config, recorder: Option<CaptureWriter>) -> anyhow::Result<Ingress> {
+        Ok(Ingress {
+            telemetry: bus.publisher()?,
+            trigger: bus.publisher()?,
+            outcome: bus.publisher()?,
+            horizon: bus.publisher()?,
+            mcu: bus.publisher()?,
+            advice: bus.subscriber()?,
+            health: Health::new(bus, "serial-ingress", Duration::from_millis(cfg.bus.heartbeat_ms))?,
+            decoder: Decoder::new(),
+            recorder,
+            record_buf: Vec::new(),
+            counters: Counters::default(),
+            warn_every: Every::new(Duration::from_secs(5)),
+            reported: DecoderStats::default(),
+            connected: false,
+        })
+    }
+
     fn publish(&mut self, msg: Message, origin_ns: u64) {
         let c = &mut self.counters;
         let r = match &msg {
@@ -255,11 +276,44 @@ impl Ingress {
     }
 }
 
+/// Why serving the port, or waiting for it, ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Exit {
-    /// The port went away; reopen it.
+    /// The port went away (or is still away); reopen it.
     PortLost,
     /// A signal asked us to stop.
     Shutdown,
+}
+
+/// Waits `backoff` with the port down, still serving heartbeats, advice
+/// (counted as dropped: it cannot be delivered) and signals. `Shutdown` if a
+/// signal came, else `PortLost` (try the port again).
+async fn wait_out_backoff(
+    ing: &mut Ingress,
+    backoff: Duration,
+    advice_fd: &AsyncFd<Fd>,
+    hb: &mut tokio::time::Interval,
+    stop: &mut (impl std::future::Future<Output = ()> + Unpin),
+) -> Exit {
+    let sleep = tokio::time::sleep(backoff);
+    tokio::pin!(sleep);
+    loop {
+        tokio::select! {
+            _ = &mut sleep => return Exit::PortLost,
+            _ = hb.tick() => ing.beat(),
+            g = advice_fd.readable() => {
+                if let Ok(mut g) = g {
+                    g.clear_ready();
+                }
+                let n = ing.take_advice().len() as u64;
+                if n > 0 {
+                    ing.counters.advice_dropped += n;
+                    warn!(n, "advice dropped: the port is down");
+                }
+            },
+            _ = &mut *stop => return Exit::Shutdown,
+        }
+    }
 }
 
 async fn serve(
@@ -345,22 +399,7 @@ async fn run(cfg: Config, cli: Cli) -> anyhow::Result<()> {
         ),
         None => None,
     };
-    let mut ing = Ingress {
-        telemetry: bus.publisher()?,
-        trigger: bus.publisher()?,
-        outcome: bus.publisher()?,
-        horizon: bus.publisher()?,
-        mcu: bus.publisher()?,
-        advice: bus.subscriber()?,
-        health: Health::new(&bus, "serial-ingress", Duration::from_millis(cfg.bus.heartbeat_ms))?,
-        decoder: Decoder::new(),
-        recorder,
-        record_buf: Vec::new(),
-        counters: Counters::default(),
-        warn_every: Every::new(Duration::from_secs(5)),
-        reported: DecoderStats::default(),
-        connected: false,
-    };
+    let mut ing = Ingress::new(&bus, &cfg, recorder)?;
     // SAFETY: the fd belongs to the advice listener, which `ing` keeps open and
     // unchanged until after `advice_fd` is dropped at the end of this function.
     let advice_fd = unsafe { AsyncFd::register_with_interest(Fd(ing.advice.raw_fd()), tokio::io::Interest::READABLE) }
@@ -405,28 +444,7 @@ async fn run(cfg: Config, cli: Cli) -> anyhow::Result<()> {
                 }
             }
         }
-        // Wait out the backoff, still serving heartbeats, advice (undeliverable)
-        // and signals.
-        let sleep = tokio::time::sleep(backoff);
-        tokio::pin!(sleep);
-        let stopped = loop {
-            tokio::select! {
-                _ = &mut sleep => break false,
-                _ = hb.tick() => ing.beat(),
-                g = advice_fd.readable() => {
-                    if let Ok(mut g) = g {
-                        g.clear_ready();
-                    }
-                    let n = ing.take_advice().len() as u64;
-                    if n > 0 {
-                        ing.counters.advice_dropped += n;
-                        warn!(n, "advice dropped: the port is down");
-                    }
-                },
-                _ = &mut stop => break true,
-            }
-        };
-        if stopped {
+        if wait_out_backoff(&mut ing, backoff, &advice_fd, &mut hb, &mut stop).await == Exit::Shutdown {
             break;
         }
         backoff = (backoff * 2).min(max);
