@@ -236,8 +236,10 @@ pub struct Cell {
     /// Final-answer latency p50 / p99 over maps, µs (trigger-to-final with
     /// anytime advice, else trigger-to-advice; max over maps): every final
     /// answer, the model's and the fallback's — what the model's pipeline
-    /// costs, not only the answers it won.
-    pub model_latency_us: (u64, u64),
+    /// costs, not only the answers it won. (JSON key `model_latency_us`, its
+    /// name in the reports already written.)
+    #[serde(rename = "model_latency_us")]
+    pub final_latency_us: (u64, u64),
     /// Trigger-to-first-answer p50 / p99, µs (max over maps).
     pub trigger_to_advice_us: (u64, u64),
     /// What the collisions hit.
@@ -314,7 +316,7 @@ fn aggregate(rows: &[&Row], reports: &[&SimReport]) -> Cell {
             reports.iter().map(|r| r.advice_fallback).sum(),
             reports.iter().map(|r| r.advice_rules).sum(),
         ),
-        model_latency_us: (final_or_first(|s| s.p50), final_or_first(|s| s.p99)),
+        final_latency_us: (final_or_first(|s| s.p50), final_or_first(|s| s.p99)),
         trigger_to_advice_us: (lat("trigger_to_advice", |s| s.p50), lat("trigger_to_advice", |s| s.p99)),
         hits: Hits::of(rows, ControllerConfig::default().decision.critical_mm),
     }
@@ -522,8 +524,8 @@ impl Plan {
             let (decisions, reports) =
                 self.training_runs(&v, scenario, trained, &work, v.store_episodes, 2000, label)?;
             let c = aggregate(&[], &reports.iter().collect::<Vec<_>>());
-            if c.model_latency_us.0 > 0 {
-                self.fill_latency_ms.insert(cell.clone(), c.model_latency_us.0 / 1000);
+            if c.final_latency_us.0 > 0 {
+                self.fill_latency_ms.insert(cell.clone(), c.final_latency_us.0 / 1000);
             }
             write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
             if v.oracle_examples {
@@ -621,8 +623,8 @@ impl Plan {
     }
 
     /// The model's median answer latency, ms, for the rules-delayed ablation:
-    /// from the Q+LLM cell's store-filling runs, where the model answers every
-    /// trigger (the measured runs answer most with the rules at once once the
+    /// the median final-answer latency of the Q+LLM cell's store-filling
+    /// runs, where the model answers every trigger it can in time (the measured runs answer most with the rules at once once the
     /// margins are calibrated, so their median says little about the model);
     /// else from its measured runs.
     fn model_latency_ms(&self, scenario: ScenarioArg) -> Option<u64> {
@@ -633,7 +635,7 @@ impl Plan {
         let reps = self.reports.get(&cell)?;
         let refs: Vec<&SimReport> = reps.iter().collect();
         let c = aggregate(&[], &refs);
-        (c.model_latency_us.0 > 0).then_some(c.model_latency_us.0 / 1000)
+        (c.final_latency_us.0 > 0).then_some(c.final_latency_us.0 / 1000)
     }
 
     fn ablation(&self, ab: Ablation, scenario: ScenarioArg) -> Variant {
@@ -912,8 +914,8 @@ fn markdown(
                         c.advice.0,
                         c.advice.1,
                         c.advice.2,
-                        c.model_latency_us.0 / 1000,
-                        c.model_latency_us.1 / 1000
+                        c.final_latency_us.0 / 1000,
+                        c.final_latency_us.1 / 1000
                     )
                 }
             }),
@@ -956,7 +958,7 @@ fn markdown(
                 c.episodes,
                 pct(&c.success),
                 pct(&c.collision),
-                c.model_latency_us.0 / 1000
+                c.final_latency_us.0 / 1000
             );
         }
     }

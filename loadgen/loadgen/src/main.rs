@@ -484,9 +484,9 @@ fn cmd_soak(a: soak::SoakArgs) -> anyhow::Result<bool> {
                 fd(s.and_then(|s| s.fds)),
                 fd(e.fds),
                 e.drops.to_string(),
-                g.map_or("?".into(), |g| g.rss_kb.0.to_string()),
-                g.map_or("?".into(), |g| g.rss_kb.1.to_string()),
-                g.is_some_and(|g| g.bounded).to_string(),
+                g.map_or("n/a".into(), |g| g.rss_kb.0.to_string()),
+                g.map_or("n/a".into(), |g| g.rss_kb.1.to_string()),
+                g.map_or("n/a (< 3 samples)".into(), |g| g.bounded.to_string()),
             ]);
         }
         println!("{t}");

@@ -254,7 +254,9 @@ fn of<'a>(half: &'a [Sample], name: &str) -> Vec<&'a ProcessSample> {
 }
 
 /// The second half's growth per process: the samples up to and including
-/// the middle one against those after it.
+/// the middle one against those after it (with 4 samples, 3 against 1: the
+/// first half holds the load's start, where the caches fill). With fewer
+/// than 3 samples the second half is empty and nothing is judged.
 fn growth(samples: &[Sample]) -> BTreeMap<String, Growth> {
     let (first, second) = samples.split_at((samples.len() / 2 + 1).min(samples.len()));
     PROCESSES

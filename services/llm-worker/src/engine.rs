@@ -72,9 +72,8 @@ pub struct EngineConfig {
     /// used with a LoRA adapter: a prefix's state then depends on whether the
     /// adapter was applied when it was evaluated.
     pub prefix_cache: Option<std::path::PathBuf>,
-    /// The most the prefix cache may take on disk, MiB (0: no limit); cut
-    /// back to it, least recently used first, when the engine loads
-    /// ([`crate::prefix_store::prune`]).
+    /// What the prefix cache is cut back to when the engine loads, MiB (0: no
+    /// limit), least recently used first ([`crate::prefix_store::prune`]).
     pub prefix_cache_mb: u64,
 }
 
@@ -384,7 +383,7 @@ impl LlamaEngine {
         let store = match (&cfg.prefix_cache, &adapter) {
             (Some(dir), None) => PrefixStore::open(dir, model_path, cfg.context)
                 .inspect(|_| {
-                    let p = crate::prefix_store::prune(dir, cfg.prefix_cache_mb << 20);
+                    let p = crate::prefix_store::prune(dir, cfg.prefix_cache_mb.saturating_mul(1 << 20));
                     if p.states > 0 {
                         tracing::info!(
                             removed = p.states,
@@ -826,25 +825,28 @@ mod tests {
         LlamaEngine::load(&model, hybridnav_advice::SYSTEM_PROMPT, cfg).unwrap()
     }
 
-    /// Loading the engine cuts the prefix cache back to its limit: an old
-    /// state beyond it (here a stand-in of another model's) is removed, and
-    /// a state stored after it (one prefix, ~3.5 MB) is kept by the next load.
+    /// Loading the engine cuts the prefix cache back to its limit, least
+    /// recently used first: an old state (a stand-in of another model's,
+    /// 6 MiB) that fits the 8 MiB limit alone stays; once a prefix's state
+    /// (~3.5 MB) has been stored after it, the next load removes the old one
+    /// and keeps the new.
     #[test]
-    fn loading_cuts_the_prefix_cache_back_to_its_limit() {
+    fn loading_cuts_the_prefix_cache_back_to_its_limit_least_recently_used_first() {
         let _one = one_at_a_time();
         let dir = tempfile::tempdir().unwrap();
         let old = dir.path().join("00000000000000ff.kv");
-        std::fs::write(&old, vec![7u8; 9 << 20]).unwrap();
-        std::fs::write(old.with_extension("sum"), b"9437184 0\n").unwrap();
+        std::fs::write(&old, vec![7u8; 6 << 20]).unwrap();
+        std::fs::write(old.with_extension("sum"), b"6291456 0\n").unwrap();
         let a_day_ago = std::time::SystemTime::now() - Duration::from_secs(86_400);
         std::fs::File::options().write(true).open(&old).unwrap().set_modified(a_day_ago).unwrap();
         let mut e = real_engine_caching_at_most(Some(dir.path()), 8);
-        assert!(!old.exists() && !old.with_extension("sum").exists(), "9 MiB against a limit of 8");
+        assert!(old.exists(), "6 MiB within a limit of 8");
         let t = hybridnav_advice::samples::all(hybridnav_protocol::Policy::QLearning).remove(0);
         let p = hybridnav_advice::prompt(&t, &[]);
         assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Computed);
         let mut e = real_engine_caching_at_most(Some(dir.path()), 8);
-        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Restored, "the state stored after the cut is kept");
+        assert!(!old.exists() && !old.with_extension("sum").exists(), "the older state went");
+        assert_eq!(e.warm(&p.prefix).unwrap(), Warmed::Restored, "the newer one stayed");
     }
 
     /// A prefix evaluated once is stored; the next engine (a restarted

@@ -406,8 +406,9 @@ fn run(cfg: Config) -> anyhow::Result<()> {
 }
 
 fn tokens(cfg: &Config) -> anyhow::Result<()> {
-    let engine = LlamaEngine::load(Path::new(&cfg.llm.model), SYSTEM_PROMPT, engine_config(&cfg.llm))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // A diagnostic: it neither reads nor cuts back the prefix cache.
+    let ec = EngineConfig { prefix_cache: None, ..engine_config(&cfg.llm) };
+    let engine = LlamaEngine::load(Path::new(&cfg.llm.model), SYSTEM_PROMPT, ec).map_err(|e| anyhow::anyhow!("{e}"))?;
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     writeln!(out, "model: {}", cfg.llm.model)?;
@@ -545,7 +546,8 @@ fn bench(
 }
 
 /// KV snapshots (3–10 MB each) get mappings of their own, so that a freed
-/// one leaves no resident hole ([`hybridnav_service::map_large_blocks`]).
+/// one leaves no resident hole ([`hybridnav_service::map_large_blocks`], set
+/// first thing in `main`, before any thread starts).
 const MAPPED_BLOCK_BYTES: usize = 1 << 20;
 
 fn main() -> anyhow::Result<()> {

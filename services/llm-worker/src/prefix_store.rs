@@ -179,16 +179,25 @@ pub struct Pruned {
 }
 
 /// Cuts the stored states in `dir` back to at most `max_bytes` (0: no
-/// limit), removing the least recently used — oldest modification time of
-/// the KV file, which [`PrefixStore::verified`] renews — first. Checksum
-/// files without their KV file are removed too. Files another worker is
-/// reading as they go cost it a recomputation, nothing else (the engine
-/// compares what it loaded).
+/// limit): keeps the most recently used — newest modification time of the
+/// KV file, which [`PrefixStore::verified`] renews — while they fit, and
+/// removes that one and every older. Checksum files without their KV file
+/// are removed too. Only the store's own names (16 hex digits, `.kv` or
+/// `.sum`) are touched. Files another worker is reading as they go cost it a
+/// recomputation, nothing else (the engine compares what it loaded).
 pub fn prune(dir: &Path, max_bytes: u64) -> Pruned {
     let Ok(entries) = std::fs::read_dir(dir) else { return Pruned::default() };
+    let ours = |p: &Path| {
+        p.file_stem()
+            .and_then(|s| s.to_str())
+            .is_some_and(|s| s.len() == 16 && s.bytes().all(|b| b.is_ascii_hexdigit()))
+    };
     let mut states = Vec::new();
     for e in entries.flatten() {
         let path = e.path();
+        if !ours(&path) {
+            continue;
+        }
         match path.extension().and_then(|x| x.to_str()) {
             Some("kv") => {
                 let Ok(meta) = e.metadata() else { continue };
@@ -205,8 +214,10 @@ pub fn prune(dir: &Path, max_bytes: u64) -> Pruned {
     }
     states.sort_by_key(|s| std::cmp::Reverse(s.0));
     let mut pruned = Pruned::default();
+    let mut full = false;
     for (_, bytes, kv) in states {
-        if max_bytes == 0 || pruned.kept_bytes + bytes <= max_bytes {
+        full = full || (max_bytes > 0 && pruned.kept_bytes + bytes > max_bytes);
+        if !full {
             pruned.kept_bytes += bytes;
             continue;
         }
@@ -335,6 +346,30 @@ mod tests {
             "B was used longest ago"
         );
         assert_eq!(prune(&dir, 1).states, 2, "a limit below one state keeps none");
+    }
+
+    #[test]
+    fn pruning_removes_everything_older_than_the_first_state_that_does_not_fit_and_nothing_foreign() {
+        let (tmp, model) = setup();
+        let dir = tmp.path().join("cache");
+        let s = store(&dir, &model, 2048);
+        let old_small = s.save("old", write_bytes(&[1; 100])).unwrap();
+        let big = s.save("big", write_bytes(&[2; 5000])).unwrap();
+        let new = s.save("new", write_bytes(&[3; 1000])).unwrap();
+        aged(&old_small, 300);
+        aged(&big, 200);
+        aged(&new, 100);
+        let foreign = [dir.join("notes.sum"), dir.join("model.kv"), dir.join("0123.kv")];
+        for f in &foreign {
+            std::fs::write(f, b"not the store's").unwrap();
+        }
+        // Room for the newest and the old small one, not for the big one
+        // between them: the small one is older than what did not fit, so it
+        // goes too.
+        let p = prune(&dir, 1300);
+        assert_eq!(p.states, 2, "{p:?}");
+        assert!(new.exists() && !big.exists() && !old_small.exists());
+        assert!(foreign.iter().all(|f| f.exists()), "only the store's own names are touched");
     }
 
     #[test]

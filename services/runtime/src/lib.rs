@@ -241,15 +241,18 @@ pub fn realtime_priority() -> u8 {
 /// the heap, and the holes they leave stay resident. The llm-worker takes and
 /// frees KV snapshots of 3–10 MB on every prefix switch: with the moving
 /// threshold its RSS swung between 273 and 295 MB over a 5-minute soak, with
-/// it fixed at 1 MiB it stays at 256–261 MB (docs/benchmarks.md *Soak*).
+/// it fixed at 1 MiB it stayed at 257–264 MB (docs/benchmarks.md *Soak*).
+///
+/// Call it before the process starts any thread: glibc's `mallopt` is
+/// MT-unsafe (it changes settings other threads' allocations read unlocked).
 ///
 /// The one `libc` call: no crate wraps glibc's `mallopt`.
 pub fn map_large_blocks(bytes: usize) -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         let Ok(bytes) = libc::c_int::try_from(bytes) else { return false };
-        // SAFETY: mallopt only sets an allocator parameter; it reads no memory
-        // of ours and is safe to call at any time.
+        // SAFETY: mallopt only sets an allocator parameter and reads no memory
+        // of ours; called, as documented, before other threads allocate.
         unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, bytes) == 1 }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]

@@ -198,10 +198,11 @@ pub struct LlmConfig {
     /// 3–4 MB per prefix, ~0.1 GB for all of SmolLM2's). Not used with a
     /// LoRA adapter. Default `var/prefix-cache`; empty: off.
     pub prefix_cache: String,
-    /// The most `prefix_cache` may take on disk, MiB; when the worker starts
-    /// it removes the least recently used states beyond it (those of an
-    /// older model, prompt or build). Default 256 (two or three sets of
-    /// SmolLM2's); 0: no limit.
+    /// What `prefix_cache` is cut back to when the worker starts, MiB: it
+    /// removes the least recently used states beyond it (those of an older
+    /// model, prompt or build). During a run the worker may store more. A
+    /// limit below one model's states makes every start compute some again.
+    /// Default 256 (SmolLM2's take ~71 MB); 0: no limit; at most 1 048 576.
     pub prefix_cache_mb: u64,
 }
 
@@ -551,6 +552,7 @@ impl Config {
         range("llm.context", self.llm.context, 256, 131_072)?;
         range("llm.max_tokens", self.llm.max_tokens, 4, 512)?;
         range("llm.deadline_margin_ms", self.llm.deadline_margin_ms, 0, 10_000)?;
+        range("llm.prefix_cache_mb", self.llm.prefix_cache_mb, 0, 1_048_576)?;
         let known = |n: &str| hybridnav_protocol::Situation::ALL.iter().any(|s| s.name() == n);
         for n in &self.llm.anytime {
             check(known(n), "llm.anytime", || format!("unknown situation {n:?}"))?;
