@@ -147,16 +147,21 @@ pub struct SoakReport {
 pub fn growth_bounded(first: &[&ProcessSample], second: &[&ProcessSample]) -> Growth {
     let rss = |h: &[&ProcessSample]| h.iter().map(|p| p.rss_kb).max();
     let fds = |h: &[&ProcessSample]| h.iter().filter_map(|p| p.fds).max();
-    let rss_ok = match (rss(first), rss(second)) {
+    let (rss_first, rss_second) = (rss(first), rss(second));
+    let (fds_first, fds_second) = (fds(first), fds(second));
+    let rss_ok = match (rss_first, rss_second) {
         (Some(a), Some(b)) => b <= a + (a / 20).max(4096),
         _ => true,
     };
-    let fds_ok = match (fds(first), fds(second)) {
+    let fds_ok = match (fds_first, fds_second) {
         (Some(a), Some(b)) => b <= a + 2,
         _ => true,
     };
-    let (rss_first, rss_second) = (rss(first).unwrap_or(0), rss(second).unwrap_or(0));
-    Growth { rss_kb: (rss_first, rss_second), fds: (fds(first), fds(second)), bounded: rss_ok && fds_ok }
+    Growth {
+        rss_kb: (rss_first.unwrap_or(0), rss_second.unwrap_or(0)),
+        fds: (fds_first, fds_second),
+        bounded: rss_ok && fds_ok,
+    }
 }
 
 fn fds_of(pid: u32) -> Option<u64> {

@@ -405,10 +405,16 @@ fn run(cfg: Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The configured model without the prefix cache, for the diagnostics
+/// (`tokens`, `bench`): they neither read nor cut back the cache, and the
+/// bench's "cold prefix" means evaluated, not loaded from disk.
+fn engine_without_cache(cfg: &LlmConfig) -> anyhow::Result<LlamaEngine> {
+    let ec = EngineConfig { prefix_cache: None, ..engine_config(cfg) };
+    LlamaEngine::load(Path::new(&cfg.model), SYSTEM_PROMPT, ec).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
 fn tokens(cfg: &Config) -> anyhow::Result<()> {
-    // A diagnostic: it neither reads nor cuts back the prefix cache.
-    let ec = EngineConfig { prefix_cache: None, ..engine_config(&cfg.llm) };
-    let engine = LlamaEngine::load(Path::new(&cfg.llm.model), SYSTEM_PROMPT, ec).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let engine = engine_without_cache(&cfg.llm)?;
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     writeln!(out, "model: {}", cfg.llm.model)?;
@@ -445,10 +451,7 @@ fn bench(
     only: Option<&str>,
 ) -> anyhow::Result<()> {
     let load = Instant::now();
-    // No prefix cache: "cold prefix" means evaluated, not loaded from disk.
-    let llm = LlmConfig { prefix_cache: String::new(), ..cfg.llm.clone() };
-    let mut engine = LlamaEngine::load(Path::new(&llm.model), SYSTEM_PROMPT, engine_config(&llm))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut engine = engine_without_cache(&cfg.llm)?;
     let load_ms = load.elapsed().as_millis();
     let triggers: Vec<_> = [Policy::QLearning, Policy::Dqn]
         .into_iter()

@@ -161,10 +161,15 @@ impl PrefixStore {
 
     /// Removes what is stored for `rendered` (a file that would not load).
     pub fn discard(&self, rendered: &str) {
-        let (kv, sum) = self.paths(rendered);
-        let _ = std::fs::remove_file(sum);
-        let _ = std::fs::remove_file(kv);
+        remove_state(&self.paths(rendered).0);
     }
+}
+
+/// Removes a stored state: its checksum file first (a reader in between
+/// then finds no whole state), then the KV file `kv`.
+fn remove_state(kv: &Path) {
+    let _ = std::fs::remove_file(kv.with_extension("sum"));
+    let _ = std::fs::remove_file(kv);
 }
 
 /// What [`prune`] removed.
@@ -221,8 +226,7 @@ pub fn prune(dir: &Path, max_bytes: u64) -> Pruned {
             pruned.kept_bytes += bytes;
             continue;
         }
-        let _ = std::fs::remove_file(kv.with_extension("sum"));
-        let _ = std::fs::remove_file(&kv);
+        remove_state(&kv);
         pruned.states += 1;
         pruned.bytes += bytes;
     }
@@ -321,18 +325,22 @@ mod tests {
         std::fs::File::options().write(true).open(path).unwrap().set_modified(t).unwrap();
     }
 
+    /// Saves three states, the first 300 s old, the second 200 s, the third 100 s.
+    fn saved_oldest_first(s: &PrefixStore, states: [(&str, &'static [u8]); 3]) -> [PathBuf; 3] {
+        let paths = states.map(|(prefix, bytes)| s.save(prefix, write_bytes(bytes)).unwrap());
+        for (p, secs) in paths.iter().zip([300, 200, 100]) {
+            aged(p, secs);
+        }
+        paths
+    }
+
     #[test]
     fn pruning_keeps_the_most_recently_used_states_within_the_limit() {
         let (tmp, model) = setup();
         let dir = tmp.path().join("cache");
         let s = store(&dir, &model, 2048);
-        let a = s.save("A", write_bytes(&[1; 1000])).unwrap();
-        let b = s.save("B", write_bytes(&[2; 1000])).unwrap();
-        let c = s.save("C", write_bytes(&[3; 1000])).unwrap();
         // Written in the order A, B, C long ago; then A is loaded again.
-        aged(&a, 300);
-        aged(&b, 200);
-        aged(&c, 100);
+        let [a, b, _] = saved_oldest_first(&s, [("A", &[1; 1000]), ("B", &[2; 1000]), ("C", &[3; 1000])]);
         assert!(s.verified("A").is_some());
         std::fs::write(dir.join("0123456789abcdef.sum"), b"orphan").unwrap();
         let each = std::fs::metadata(&a).unwrap().len() + std::fs::metadata(a.with_extension("sum")).unwrap().len();
@@ -353,12 +361,8 @@ mod tests {
         let (tmp, model) = setup();
         let dir = tmp.path().join("cache");
         let s = store(&dir, &model, 2048);
-        let old_small = s.save("old", write_bytes(&[1; 100])).unwrap();
-        let big = s.save("big", write_bytes(&[2; 5000])).unwrap();
-        let new = s.save("new", write_bytes(&[3; 1000])).unwrap();
-        aged(&old_small, 300);
-        aged(&big, 200);
-        aged(&new, 100);
+        let [old_small, big, new] =
+            saved_oldest_first(&s, [("old", &[1; 100]), ("big", &[2; 5000]), ("new", &[3; 1000])]);
         let foreign = [dir.join("notes.sum"), dir.join("model.kv"), dir.join("0123.kv")];
         for f in &foreign {
             std::fs::write(f, b"not the store's").unwrap();
@@ -381,8 +385,7 @@ mod tests {
         let (old, fresh) = (dir.join("0123.kv.tmp-1-0"), dir.join("0123.kv.tmp-2-0"));
         std::fs::write(&old, b"half").unwrap();
         std::fs::write(&fresh, b"being written").unwrap();
-        let two_hours_ago = std::time::SystemTime::now() - Duration::from_secs(7200);
-        std::fs::File::options().write(true).open(&old).unwrap().set_modified(two_hours_ago).unwrap();
+        aged(&old, 7200);
         let s = store(&dir, &model, 2048);
         assert!(!old.exists(), "a stale temporary is removed");
         assert!(fresh.exists(), "one another writer may still be writing is kept");

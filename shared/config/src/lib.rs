@@ -195,7 +195,7 @@ pub struct LlmConfig {
     pub lora_situations: Vec<String>,
     /// A directory where the worker keeps the prompt prefixes' KV states
     /// across runs, so that it starts warm (llm-worker's `prefix_store`;
-    /// 3–4 MB per prefix, ~0.1 GB for all of SmolLM2's). Not used with a
+    /// 3–4 MB per prefix, ~71 MB for all of SmolLM2's). Not used with a
     /// LoRA adapter. Default `var/prefix-cache`; empty: off.
     pub prefix_cache: String,
     /// What `prefix_cache` is cut back to when the worker starts, MiB: it
