@@ -383,12 +383,7 @@ fn micro(out: &mut Out, c: &mut Counter) {
 #[entry]
 fn main() -> ! {
     let mut out = Out(hio::hstdout().ok());
-    let mut p = cortex_m::Peripherals::take().expect("peripherals taken once");
-    p.SYST.set_clock_source(SystClkSource::Core);
-    p.SYST.set_reload(0x00FF_FFFF);
-    p.SYST.clear_current();
-    p.SYST.enable_counter();
-
+    start_systick();
     let _ = writeln!(
         out,
         "hybridnav-qemu: firmware core on mps2-an386 (Cortex-M4F), instructions via SysTick under -icount shift=0"
@@ -401,7 +396,33 @@ fn main() -> ! {
     micro(&mut out, &mut c);
 
     let r = scenario::run(&mut c);
-    let mut passed = exact;
+    let checks_passed = report_scenario(&mut out, &r);
+    if c.dropped > 0 {
+        let _ = writeln!(out, "warning: {} samples not kept for medians", c.dropped);
+    }
+    let worst_per_path = report_paths(&mut out, &mut c);
+    let (budgets_hold, fraction) = judge_budgets(&mut out, &c, &worst_per_path, exact);
+    let passed = exact && checks_passed && budgets_hold;
+    let _ = writeln!(out, "result: {}", if passed { "PASS" } else { "FAIL" });
+    let _ = writeln!(out, "worst_step_budget_fraction={fraction:.4}");
+    debug::exit(if passed { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
+    #[allow(clippy::empty_loop)]
+    loop {}
+}
+
+/// Starts SysTick free-running from the core clock over its full 24-bit range.
+fn start_systick() {
+    let mut p = cortex_m::Peripherals::take().expect("peripherals taken once");
+    p.SYST.set_clock_source(SystClkSource::Core);
+    p.SYST.set_reload(0x00FF_FFFF);
+    p.SYST.clear_current();
+    p.SYST.enable_counter();
+}
+
+/// Prints every scenario check, each phase's triggers (with the segments they
+/// fired in) and counters, and the digest line; true when every check passed.
+fn report_scenario(out: &mut Out, r: &scenario::Report) -> bool {
+    let mut passed = true;
     for (name, ok) in r.checks() {
         passed &= ok;
         let _ = writeln!(out, "check {} {name}", if ok { "ok" } else { "FAILED" });
@@ -442,12 +463,14 @@ fn main() -> ! {
         "digest actions=0x{:016x} frames=0x{:016x} steps={} frame_bytes={}",
         r.actions_digest, r.frames_digest, r.steps, r.frame_bytes
     );
-    if c.dropped > 0 {
-        let _ = writeln!(out, "warning: {} samples not kept for medians", c.dropped);
-    }
+    passed
+}
 
-    // Per-path statistics: sorting the packed (path, count) samples groups them by
-    // path, each group in ascending count order.
+/// Prints min / median / max instructions per path (and, for a step path, its
+/// worst sensor-to-motor half); returns each path's maximum.
+fn report_paths(out: &mut Out, c: &mut Counter) -> [u32; N_PATHS] {
+    // Sorting the packed (path, count) samples groups them by path, each group
+    // in ascending count order.
     let n = c.n;
     c.samples[..n].sort_unstable();
     let _ = writeln!(out, "instructions per call (exact; CPI bound {CPI_BOUND}, {} MHz):", MCU_HZ / 1_000_000);
@@ -488,6 +511,15 @@ fn main() -> ! {
             let _ = writeln!(out);
         }
     }
+    worst_per_path
+}
+
+/// Prints the worst step, the worst tick against [`TICK_LIMIT`] and the worst
+/// sensor-to-motor path against [`MOTOR_LIMIT`] (naming every path over
+/// [`MOTOR_TARGET`]) and a FAIL line for each broken condition; returns
+/// whether both limits hold and the worst sensor-to-motor path's share of the
+/// budget.
+fn judge_budgets(out: &mut Out, c: &Counter, worst_per_path: &[u32; N_PATHS], exact: bool) -> (bool, f64) {
     if let Some(p) = Path::ALL.iter().filter(|p| p.is_step()).max_by_key(|p| worst_per_path[p.index()]) {
         let w = worst_per_path[p.index()];
         let _ = writeln!(out, "worst step alone: {w} instructions, {} ({:.1} us)", p.name(), estimate_us(w));
@@ -504,7 +536,7 @@ fn main() -> ! {
     let tick_fraction = estimate_us(worst) / PERIOD_US as f64;
     let _ = writeln!(out, "worst tick share of the {PERIOD_US} us period: {tick_fraction:.4} (limit {TICK_LIMIT})");
     let Some(motor_path) = Path::ALL.iter().copied().max_by_key(|p| c.motor_max[p.index()]) else {
-        unreachable_exit(&mut out)
+        unreachable_exit(out)
     };
     let motor_worst = c.motor_max[motor_path.index()];
     let fraction = estimate_us(motor_worst) / BUDGET_US as f64;
@@ -533,12 +565,7 @@ fn main() -> ! {
     if tick_fraction > TICK_LIMIT {
         let _ = writeln!(out, "FAIL: the worst tick exceeds {TICK_LIMIT} of the {PERIOD_US} us period");
     }
-    passed &= fraction <= MOTOR_LIMIT && tick_fraction <= TICK_LIMIT;
-    let _ = writeln!(out, "result: {}", if passed { "PASS" } else { "FAIL" });
-    let _ = writeln!(out, "worst_step_budget_fraction={fraction:.4}");
-    debug::exit(if passed { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
-    #[allow(clippy::empty_loop)]
-    loop {}
+    (fraction <= MOTOR_LIMIT && tick_fraction <= TICK_LIMIT, fraction)
 }
 
 /// Ends the run as failed (a path list without paths cannot happen).
