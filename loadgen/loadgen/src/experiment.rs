@@ -32,6 +32,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use hybridnav_config::{Config, Labels};
 use hybridnav_firmware::ControllerConfig;
+use hybridnav_protocol::Situation;
 use hybridnav_sim::metrics::{Estimate, mean_interval, paired_bootstrap, wilson_interval};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -159,6 +160,23 @@ pub struct ExperimentArgs {
     /// Service config (TOML).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// The situations the decision function may ask for help in, in every
+    /// cell (comma-separated names as in the protocol: high_risk_avoidance,
+    /// deadlock_resolution, navigation_optimization, q_table_enhancement,
+    /// adaptive_exploration, learning_rate_optimization, adaptive_speed).
+    #[arg(long, value_delimiter = ',', value_parser = parse_situation, default_value = ALL_SITUATIONS)]
+    situations: Vec<Situation>,
+}
+
+/// Every situation's name, the default of `--situations`.
+const ALL_SITUATIONS: &str = "high_risk_avoidance,deadlock_resolution,navigation_optimization,q_table_enhancement,\
+                              adaptive_exploration,learning_rate_optimization,adaptive_speed";
+
+fn parse_situation(name: &str) -> Result<Situation, String> {
+    Situation::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| {
+        let names: Vec<&str> = Situation::ALL.iter().map(|s| s.name()).collect();
+        format!("unknown situation '{name}' (one of {})", names.join(", "))
+    })
 }
 
 impl ExperimentArgs {
@@ -175,6 +193,17 @@ impl ExperimentArgs {
             bail!("{} is both a training and a measured map: the split must be disjoint", m.display());
         }
         Ok(())
+    }
+
+    /// The controller of every cell: the firmware's defaults, asking for help
+    /// only in `--situations`.
+    fn controller(&self) -> ControllerConfig {
+        let mut c = ControllerConfig::default();
+        c.decision.situation_enabled = [false; Situation::ALL.len()];
+        for s in &self.situations {
+            c.decision.situation_enabled[s.index()] = true;
+        }
+        c
     }
 
     fn apply_quick(&mut self) {
@@ -462,6 +491,7 @@ impl Plan {
             scenario,
             seed: self.a.seed,
             dqn_blob,
+            controller: self.a.controller(),
             ..SimOptions::new(map.to_path_buf(), start, goal, self.svc.clone(), work_dir)
         })
     }
@@ -643,7 +673,7 @@ impl Plan {
             name: format!("q-llm/{}", ab.name()),
             method: Method::QLlm,
             service: self.svc.clone(),
-            controller: ControllerConfig::default(),
+            controller: self.a.controller(),
             store_episodes: self.a.store_episodes,
             episodes: self.a.ablation_episodes,
             calibrate: true,
@@ -734,7 +764,7 @@ fn variants(a: &ExperimentArgs, svc: &Config) -> anyhow::Result<Vec<Variant>> {
             name: m.name().to_string(),
             method: *m,
             service: svc.clone(),
-            controller: ControllerConfig::default(),
+            controller: a.controller(),
             store_episodes: a.store_episodes,
             episodes: a.episodes,
             calibrate: true,
@@ -754,7 +784,7 @@ fn variants(a: &ExperimentArgs, svc: &Config) -> anyhow::Result<Vec<Variant>> {
             name: "dqn-handset".into(),
             method: Method::Dqn,
             service: svc.clone(),
-            controller: ControllerConfig::default(),
+            controller: a.controller(),
             store_episodes: 0,
             episodes: a.episodes,
             calibrate: false,
@@ -870,6 +900,10 @@ fn markdown(
         a.store_episodes,
         a.seed
     );
+    if a.situations.len() < Situation::ALL.len() {
+        let names: Vec<&str> = a.situations.iter().map(|s| s.name()).collect();
+        let _ = writeln!(md, "Advice asked for only in: {} (`--situations`).\n", names.join(", "));
+    }
     let mut cols: Vec<(String, Option<Method>)> = a.methods.iter().map(|m| (m.name().to_string(), Some(*m))).collect();
     if cells.keys().any(|k| k.starts_with("dqn-handset/")) {
         cols.push(("dqn-handset".into(), None));
@@ -1146,6 +1180,23 @@ mod tests {
         let mut empty = args(&[]);
         empty.maps.clear();
         assert!(empty.check().unwrap_err().to_string().contains("--maps is empty"));
+    }
+
+    #[test]
+    fn the_situations_flag_decides_where_every_cell_may_ask_for_help() {
+        let enabled = |a: &ExperimentArgs| a.controller().decision.situation_enabled;
+        assert_eq!(enabled(&args(&[])), [true; 7], "all seven by default");
+        let a = args(&["--situations", "high_risk_avoidance,adaptive_speed", "--methods", "q-llm,dqn-llm"]);
+        let want = [true, false, false, false, false, false, true];
+        assert_eq!(enabled(&a), want);
+        let cells = variants(&a, &Config::default()).unwrap();
+        assert!(cells.len() >= 2);
+        for v in &cells {
+            assert_eq!(v.controller.decision.situation_enabled, want, "{}", v.name);
+        }
+        let bad = Cli::try_parse_from(["experiment", "--situations", "speed"]).err().unwrap().to_string();
+        assert!(bad.contains("unknown situation 'speed'"), "{bad}");
+        assert!(Cli::try_parse_from(["experiment", "--situations", ""]).is_err(), "an empty list is refused");
     }
 
     fn ended(outcome: &'static str, hit: Option<&'static str>, seen: Option<u16>, bearing: Option<f64>) -> Row {
