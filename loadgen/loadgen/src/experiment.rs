@@ -885,6 +885,24 @@ fn markdown(
     curve: &Curves,
     wall_s: f64,
 ) -> String {
+    let mut md = setup_md(a);
+    let mut cols: Vec<(String, Option<Method>)> = a.methods.iter().map(|m| (m.name().to_string(), Some(*m))).collect();
+    if cells.keys().any(|k| k.starts_with("dqn-handset/")) {
+        cols.push(("dqn-handset".into(), None));
+    }
+    for scenario in &a.scenarios {
+        md.push_str(&scenario_md(*scenario, &cols, cells));
+    }
+    md.push_str(&comparisons_md(cmp));
+    md.push_str(&ablations_md(cells));
+    md.push_str(&curve_md(curve));
+    let _ = writeln!(md, "\nWall time: {wall_s:.0} s.");
+    md
+}
+
+/// The run's setup: maps, scale, training, seed, and the situations when
+/// `--situations` restricted them.
+fn setup_md(a: &ExperimentArgs) -> String {
     let mut md = String::new();
     let names = |m: &[PathBuf]| m.iter().map(|p| stem(p)).collect::<Vec<_>>().join(", ");
     let _ = writeln!(
@@ -904,67 +922,74 @@ fn markdown(
         let names: Vec<&str> = a.situations.iter().map(|s| s.name()).collect();
         let _ = writeln!(md, "Advice asked for only in: {} (`--situations`).\n", names.join(", "));
     }
-    let mut cols: Vec<(String, Option<Method>)> = a.methods.iter().map(|m| (m.name().to_string(), Some(*m))).collect();
-    if cells.keys().any(|k| k.starts_with("dqn-handset/")) {
-        cols.push(("dqn-handset".into(), None));
-    }
-    for scenario in &a.scenarios {
-        let s = format!("{scenario:?}").to_lowercase();
-        let _ = writeln!(md, "### {scenario:?}\n");
-        let header: Vec<&str> = cols.iter().map(|(n, _)| n.as_str()).collect();
-        let _ = writeln!(md, "| metric | {} |", header.join(" | "));
-        let _ = writeln!(md, "|---|{}", "---|".repeat(cols.len()));
-        type Fmt = fn(&Cell, Option<(f64, f64, f64, f64)>) -> String;
-        let metrics: [(&str, Fmt); 7] = [
-            ("successful navigation", |c, p| {
-                format!("{}{}", pct(&c.success), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.3 * 100.0)))
-            }),
-            ("collision rate", |c, p| {
-                format!("{}{}", pct(&c.collision), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.2 * 100.0)))
-            }),
-            ("deadlock recovery", |c, p| {
+    md
+}
+
+/// One scenario's table: a row per metric, a column per cell (`cols`: name,
+/// and the method whose paper figure is quoted).
+fn scenario_md(scenario: ScenarioArg, cols: &[(String, Option<Method>)], cells: &BTreeMap<String, Cell>) -> String {
+    let mut md = String::new();
+    let s = format!("{scenario:?}").to_lowercase();
+    let _ = writeln!(md, "### {scenario:?}\n");
+    let header: Vec<&str> = cols.iter().map(|(n, _)| n.as_str()).collect();
+    let _ = writeln!(md, "| metric | {} |", header.join(" | "));
+    let _ = writeln!(md, "|---|{}", "---|".repeat(cols.len()));
+    type Fmt = fn(&Cell, Option<(f64, f64, f64, f64)>) -> String;
+    let metrics: [(&str, Fmt); 7] = [
+        ("successful navigation", |c, p| {
+            format!("{}{}", pct(&c.success), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.3 * 100.0)))
+        }),
+        ("collision rate", |c, p| {
+            format!("{}{}", pct(&c.collision), p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.2 * 100.0)))
+        }),
+        ("deadlock recovery", |c, p| {
+            format!(
+                "{} of {} = {}{}",
+                c.deadlocks.1,
+                c.deadlocks.0,
+                pct(&c.recovery),
+                p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.0 * 100.0))
+            )
+        }),
+        ("time to goal, s", |c, p| {
+            format!("{}{}", secs(&c.time_to_goal_s), p.map_or(String::new(), |p| format!(" (paper {:.0})", p.1)))
+        }),
+        ("timeout", |c, _| pct(&c.timeout)),
+        ("collisions: with a mover (from the side) / unseen", |c, _| {
+            let h = c.hits;
+            format!("{} ({}) / {} of {}", h.mover, h.mover_side, h.unseen, h.mover + h.obstacle)
+        }),
+        ("advice model / fallback / provisional; final answer p50 / p99", |c, _| {
+            if c.advice == (0, 0, 0) {
+                "–".into()
+            } else {
                 format!(
-                    "{} of {} = {}{}",
-                    c.deadlocks.1,
-                    c.deadlocks.0,
-                    pct(&c.recovery),
-                    p.map_or(String::new(), |p| format!(" (paper {:.0}%)", p.0 * 100.0))
+                    "{} / {} / {}; {} / {} ms",
+                    c.advice.0,
+                    c.advice.1,
+                    c.advice.2,
+                    c.final_latency_us.0 / 1000,
+                    c.final_latency_us.1 / 1000
                 )
-            }),
-            ("time to goal, s", |c, p| {
-                format!("{}{}", secs(&c.time_to_goal_s), p.map_or(String::new(), |p| format!(" (paper {:.0})", p.1)))
-            }),
-            ("timeout", |c, _| pct(&c.timeout)),
-            ("collisions: with a mover (from the side) / unseen", |c, _| {
-                let h = c.hits;
-                format!("{} ({}) / {} of {}", h.mover, h.mover_side, h.unseen, h.mover + h.obstacle)
-            }),
-            ("advice model / fallback / provisional; final answer p50 / p99", |c, _| {
-                if c.advice == (0, 0, 0) {
-                    "–".into()
-                } else {
-                    format!(
-                        "{} / {} / {}; {} / {} ms",
-                        c.advice.0,
-                        c.advice.1,
-                        c.advice.2,
-                        c.final_latency_us.0 / 1000,
-                        c.final_latency_us.1 / 1000
-                    )
-                }
-            }),
-        ];
-        for (name, f) in metrics {
-            let vals: Vec<String> = cols
-                .iter()
-                .map(|(n, m)| {
-                    cells.get(&format!("{n}/{s}")).map_or("–".into(), |c| f(c, m.and_then(|m| paper(m, *scenario))))
-                })
-                .collect();
-            let _ = writeln!(md, "| {name} | {} |", vals.join(" | "));
-        }
-        md.push('\n');
+            }
+        }),
+    ];
+    for (name, f) in metrics {
+        let vals: Vec<String> = cols
+            .iter()
+            .map(|(n, m)| {
+                cells.get(&format!("{n}/{s}")).map_or("–".into(), |c| f(c, m.and_then(|m| paper(m, scenario))))
+            })
+            .collect();
+        let _ = writeln!(md, "| {name} | {} |", vals.join(" | "));
     }
+    md.push('\n');
+    md
+}
+
+/// The paired differences, one row per comparison.
+fn comparisons_md(cmp: &[Comparison]) -> String {
+    let mut md = String::new();
     let _ = writeln!(md, "### Paired differences (same map, same episode; bootstrap 95 % interval, points)\n");
     let _ = writeln!(md, "| cell − reference | scenario | pairs | Δ success | Δ collision |");
     let _ = writeln!(md, "|---|---|---|---|---|");
@@ -980,41 +1005,54 @@ fn markdown(
             signed_pct(&c.collision)
         );
     }
+    md
+}
+
+/// The ablation cells (keys `method/ablation/scenario`); empty without any.
+fn ablations_md(cells: &BTreeMap<String, Cell>) -> String {
+    let mut md = String::new();
     let ablations: Vec<(&String, &Cell)> = cells.iter().filter(|(k, _)| k.matches('/').count() == 2).collect();
-    if !ablations.is_empty() {
-        let _ = writeln!(md, "\n### Ablations (Q+LLM with one lever removed)\n");
-        let _ = writeln!(md, "| cell | episodes | success | collision | final answer p50 ms |");
-        let _ = writeln!(md, "|---|---|---|---|---|");
-        for (k, c) in ablations {
-            let _ = writeln!(
-                md,
-                "| {k} | {} | {} | {} | {} |",
-                c.episodes,
-                pct(&c.success),
-                pct(&c.collision),
-                c.final_latency_us.0 / 1000
-            );
-        }
+    if ablations.is_empty() {
+        return md;
     }
-    if !curve.is_empty() {
-        let _ = writeln!(md, "\n### Learning curve (static, from an empty table)\n");
+    let _ = writeln!(md, "\n### Ablations (Q+LLM with one lever removed)\n");
+    let _ = writeln!(md, "| cell | episodes | success | collision | final answer p50 ms |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for (k, c) in ablations {
         let _ = writeln!(
             md,
-            "| episodes | {} |",
-            curve.keys().map(|k| format!("{k} success / return")).collect::<Vec<_>>().join(" | ")
+            "| {k} | {} | {} | {} | {} |",
+            c.episodes,
+            pct(&c.success),
+            pct(&c.collision),
+            c.final_latency_us.0 / 1000
         );
-        let _ = writeln!(md, "|---|{}", "---|".repeat(curve.len()));
-        let n = curve.values().map(Vec::len).max().unwrap_or(0);
-        for i in 0..n {
-            let x = curve.values().find_map(|v| v.get(i)).map_or(0.0, |p| p.0);
-            let vals: Vec<String> = curve
-                .values()
-                .map(|v| v.get(i).map_or("–".into(), |p| format!("{:.0}% / {:.1}", p.1 * 100.0, p.2)))
-                .collect();
-            let _ = writeln!(md, "| {x:.0} | {} |", vals.join(" | "));
-        }
     }
-    let _ = writeln!(md, "\nWall time: {wall_s:.0} s.");
+    md
+}
+
+/// The learning curve, a row per block of episodes; empty without one.
+fn curve_md(curve: &Curves) -> String {
+    let mut md = String::new();
+    if curve.is_empty() {
+        return md;
+    }
+    let _ = writeln!(md, "\n### Learning curve (static, from an empty table)\n");
+    let _ = writeln!(
+        md,
+        "| episodes | {} |",
+        curve.keys().map(|k| format!("{k} success / return")).collect::<Vec<_>>().join(" | ")
+    );
+    let _ = writeln!(md, "|---|{}", "---|".repeat(curve.len()));
+    let n = curve.values().map(Vec::len).max().unwrap_or(0);
+    for i in 0..n {
+        let x = curve.values().find_map(|v| v.get(i)).map_or(0.0, |p| p.0);
+        let vals: Vec<String> = curve
+            .values()
+            .map(|v| v.get(i).map_or("–".into(), |p| format!("{:.0}% / {:.1}", p.1 * 100.0, p.2)))
+            .collect();
+        let _ = writeln!(md, "| {x:.0} | {} |", vals.join(" | "));
+    }
     md
 }
 
@@ -1197,6 +1235,23 @@ mod tests {
         let bad = Cli::try_parse_from(["experiment", "--situations", "speed"]).err().unwrap().to_string();
         assert!(bad.contains("unknown situation 'speed'"), "{bad}");
         assert!(Cli::try_parse_from(["experiment", "--situations", ""]).is_err(), "an empty list is refused");
+    }
+
+    #[test]
+    fn the_report_says_where_advice_was_restricted_and_leaves_out_sections_it_has_nothing_for() {
+        let mut row = ended("success", None, None, None);
+        row.scenario = ScenarioArg::Static;
+        let cells = BTreeMap::from([("q/static".to_string(), aggregate(&[&row], &[]))]);
+        let all = markdown(&args(&["--methods", "q"]), &cells, &[], &Curves::new(), 1.0);
+        assert!(!all.contains("Advice asked for only in"), "{all}");
+        assert!(!all.contains("### Ablations") && !all.contains("### Learning curve"), "{all}");
+        assert!(all.contains("| successful navigation | 100% "), "{all}");
+        let some =
+            markdown(&args(&["--methods", "q", "--situations", "adaptive_speed"]), &cells, &[], &Curves::new(), 1.0);
+        assert!(some.contains("Advice asked for only in: adaptive_speed (`--situations`)."), "{some}");
+        let curve = Curves::from([("q".to_string(), vec![(10.0, 0.5, 3.25)])]);
+        let with_curve = markdown(&args(&["--methods", "q"]), &cells, &[], &curve, 1.0);
+        assert!(with_curve.contains("| 10 | 50% / 3.2 |"), "{with_curve}");
     }
 
     fn ended(outcome: &'static str, hit: Option<&'static str>, seen: Option<u16>, bearing: Option<f64>) -> Row {
