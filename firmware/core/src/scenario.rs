@@ -68,7 +68,9 @@
 //! [`Controller::end_episode`]: crate::Controller::end_episode
 
 use crate::config::ControllerConfig;
-use crate::controller::{Controller, EpisodeEnd, GoalFix, MotorCommand, PolicyKind, Reading, Readings, SensorFault};
+use crate::controller::{
+    Controller, EpisodeEnd, GoalFix, MotorCommand, PolicyKind, Reading, Readings, SensorFault, StepEvents,
+};
 use crate::discretise::N_STATES;
 use crate::dqn::{DEFAULT_BLOB, Mlp, REACTIVE_BLOB};
 use heapless::{Deque, Vec};
@@ -313,6 +315,39 @@ pub struct PhaseReport {
     pub bad_advice_rx_errors: u32,
     /// Final ε.
     pub epsilon: f32,
+}
+
+impl PhaseReport {
+    /// Counts what one step did (`segment`: its index in the phase's script;
+    /// `faulty_tof`: whether the segment's sensors were failing).
+    fn tally_step(&mut self, ev: &StepEvents, segment: usize, faulty_tof: bool) {
+        self.steps += 1;
+        if let Some((_, sit)) = ev.trigger {
+            self.triggers[sit.index()] += 1;
+            self.trigger_segments[sit.index()] |= 1 << segment.min(31);
+        }
+        self.agent_steps += u32::from(ev.agent_step);
+        self.advice_applied += u32::from(ev.advice_applied.is_some());
+        self.shield_refused += u32::from(ev.shield_refused);
+        if ev.safe_stop {
+            if faulty_tof {
+                self.fault_safe_stops += 1;
+            } else {
+                self.other_safe_stops += 1;
+            }
+        }
+    }
+
+    /// Takes the controller's state at the end of the phase: entries learned,
+    /// counters, receive statistics, ε.
+    fn finish(&mut self, c: &Controller) {
+        let t = c.table();
+        self.learned_entries =
+            (0..N_STATES as u8).map(|s| t.row(s).iter().filter(|q| **q != 0.0).count() as u32).sum::<u32>();
+        self.counters = *c.counters();
+        self.rx_stats = *c.rx_stats();
+        self.epsilon = c.epsilon();
+    }
 }
 
 /// The result of [`run`].
@@ -565,6 +600,23 @@ struct Sim {
 }
 
 impl Sim {
+    /// Takes this step's UART bytes from the FIFO into `chunk`: at most 115
+    /// bytes per 10 ms. Returns how many.
+    fn uart_chunk(&mut self, chunk: &mut [u8; UART_BYTES_PER_STEP]) -> usize {
+        let mut n = 0;
+        while n < UART_BYTES_PER_STEP {
+            match self.fifo.pop_front() {
+                Some(b) => {
+                    chunk[n] = b;
+                    n += 1;
+                }
+                None => break,
+            }
+        }
+        self.rep.max_rx_per_step = self.rep.max_rx_per_step.max(n as u32);
+        n
+    }
+
     fn new(policy: Policy) -> Self {
         Self {
             policy,
@@ -858,31 +910,9 @@ fn run_phase<P: Probe>(
                 Uart::Garbage => sim.garbage(),
                 Uart::BadAdvice => sim.bad_traffic(j),
             }
-            // The UART: at most 115 bytes per 10 ms.
-            let mut n = 0;
-            while n < UART_BYTES_PER_STEP {
-                match sim.fifo.pop_front() {
-                    Some(b) => {
-                        chunk[n] = b;
-                        n += 1;
-                    }
-                    None => break,
-                }
-            }
-            sim.rep.max_rx_per_step = sim.rep.max_rx_per_step.max(n as u32);
+            let n = sim.uart_chunk(&mut chunk);
             if n > 0 {
-                let before = *c.counters();
-                probe.start();
-                c.receive(&chunk[..n]);
-                probe.stop();
-                let after = c.counters();
-                probe.record(if after.rx_errors != before.rx_errors {
-                    Path::RxGarbage
-                } else if after.rx_frames != before.rx_frames {
-                    Path::RxFrames
-                } else {
-                    Path::RxPartial
-                });
+                receive_measured(c, &chunk[..n], probe);
             }
 
             let readings = sim.readings(s, j);
@@ -896,42 +926,11 @@ fn run_phase<P: Probe>(
             let out = commanded.finish();
             probe.stop();
             debug_assert!(out.motor == motor && out.action == action);
-            let ev = out.events;
-            probe.record(if ev.safe_stop {
-                Path::SafeStop
-            } else if let Some((_, sit)) = ev.trigger {
-                Path::Trigger(sit)
-            } else if ev.advice_applied.is_some() {
-                Path::AdviceApplied
-            } else if ev.shield_refused {
-                Path::ShieldRefused
-            } else if ev.advice_ignored {
-                Path::AdviceIgnored
-            } else if ev.agent_step {
-                if policy == Policy::Dqn { Path::AgentDqn } else { Path::AgentQ }
-            } else if ev.telemetry {
-                Path::Telemetry
-            } else {
-                Path::Plain
-            });
+            probe.record(step_path(&out.events, policy));
             digest_step(actions, out.action, out.motor);
             frames.write(out.frames);
             *frame_bytes += out.frames.len() as u32;
-            sim.rep.steps += 1;
-            if let Some((_, sit)) = ev.trigger {
-                sim.rep.triggers[sit.index()] += 1;
-                sim.rep.trigger_segments[sit.index()] |= 1 << si.min(31);
-            }
-            sim.rep.agent_steps += u32::from(ev.agent_step);
-            sim.rep.advice_applied += u32::from(ev.advice_applied.is_some());
-            sim.rep.shield_refused += u32::from(ev.shield_refused);
-            if ev.safe_stop {
-                if matches!(s.tof, Tof::Faulty) {
-                    sim.rep.fault_safe_stops += 1;
-                } else {
-                    sim.rep.other_safe_stops += 1;
-                }
-            }
+            sim.rep.tally_step(&out.events, si, matches!(s.tof, Tof::Faulty));
             sim.absorb(out.frames);
             sim.t_us += STEP_US;
         }
@@ -954,13 +953,46 @@ fn run_phase<P: Probe>(
             sim.absorb(out);
         }
     }
-    let t = c.table();
-    sim.rep.learned_entries =
-        (0..N_STATES as u8).map(|s| t.row(s).iter().filter(|q| **q != 0.0).count() as u32).sum::<u32>();
-    sim.rep.counters = *c.counters();
-    sim.rep.rx_stats = *c.rx_stats();
-    sim.rep.epsilon = c.epsilon();
+    sim.rep.finish(c);
     sim.rep
+}
+
+/// Hands one step's UART bytes to the controller, measured, and records the
+/// path by what they were: garbage, whole frames, or part of one.
+fn receive_measured<P: Probe>(c: &mut Controller, bytes: &[u8], probe: &mut P) {
+    let before = *c.counters();
+    probe.start();
+    c.receive(bytes);
+    probe.stop();
+    let after = c.counters();
+    probe.record(if after.rx_errors != before.rx_errors {
+        Path::RxGarbage
+    } else if after.rx_frames != before.rx_frames {
+        Path::RxFrames
+    } else {
+        Path::RxPartial
+    });
+}
+
+/// The path a step took, by the most significant thing it did.
+fn step_path(ev: &StepEvents, policy: Policy) -> Path {
+    if ev.safe_stop {
+        Path::SafeStop
+    } else if let Some((_, sit)) = ev.trigger {
+        Path::Trigger(sit)
+    } else if ev.advice_applied.is_some() {
+        Path::AdviceApplied
+    } else if ev.shield_refused {
+        Path::ShieldRefused
+    } else if ev.advice_ignored {
+        Path::AdviceIgnored
+    } else if ev.agent_step {
+        if policy == Policy::Dqn { Path::AgentDqn } else { Path::AgentQ }
+    } else if ev.telemetry {
+        Path::Telemetry
+    } else {
+        Path::Plain
+    }
 }
 
 /// Runs the whole script (both phases) and reports what happened.
