@@ -461,10 +461,44 @@ fn bench(
     if triggers.is_empty() {
         anyhow::bail!("no sample trigger of situation {only:?}");
     }
-    let mut cold = hdrhistogram::Histogram::<u64>::new(3)?;
-    let mut warm = hdrhistogram::Histogram::<u64>::new(3)?;
-    let mut reasons = std::collections::BTreeMap::<&str, u64>::new();
-    let mut tokens = (0usize, 0usize, 0usize);
+    let b = bench_requests(&mut engine, &triggers, &cfg.llm, requests, deadline_ms)?;
+    println!(
+        "model {} | threads {} | load {load_ms} ms | {} requests, deadline {deadline_ms} ms",
+        cfg.llm.model, cfg.llm.threads, requests
+    );
+    print_bench(&b, requests);
+    if let Some(path) = report {
+        let json = bench_report(&cfg.llm, requests, deadline_ms, &b, rss_kb());
+        std::fs::write(path, format!("{json}\n")).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// What `bench` measured: answer latency with a warm and a cold prefix, µs,
+/// the answers by reason, and tokens summed over the requests (prompt,
+/// evaluated, generated).
+struct Bench {
+    warm: hdrhistogram::Histogram<u64>,
+    cold: hdrhistogram::Histogram<u64>,
+    reasons: std::collections::BTreeMap<&'static str, u64>,
+    tokens: (usize, usize, usize),
+}
+
+/// Answers `requests` sample triggers, cycling over `triggers`, each moved a
+/// little, timing every answer.
+fn bench_requests(
+    engine: &mut LlamaEngine,
+    triggers: &[hybridnav_protocol::Trigger],
+    llm: &LlmConfig,
+    requests: usize,
+    deadline_ms: u64,
+) -> anyhow::Result<Bench> {
+    let mut b = Bench {
+        warm: hdrhistogram::Histogram::new(3)?,
+        cold: hdrhistogram::Histogram::new(3)?,
+        reasons: Default::default(),
+        tokens: (0, 0, 0),
+    };
     let mut rng = oorandom::Rand32::new(3);
     for i in 0..requests {
         // The sample moved a little each time, as a robot's readings are: the
@@ -482,26 +516,27 @@ fn bench(
         let req = PromptRequest { header, prompt: p.text(), prefill: g.prefill, grammar: g.rest };
         let was_warm = engine.is_warm(&p.prefix);
         let started = Instant::now();
-        let d = decide(Some(&mut engine), &req, &cfg.llm, i as u32).context("sample trigger does not decode")?;
+        let d = decide(Some(engine), &req, llm, i as u32).context("sample trigger does not decode")?;
         let us = started.elapsed().as_micros() as u64;
         if was_warm {
-            warm.record(us)?
+            b.warm.record(us)?
         } else {
-            cold.record(us)?
+            b.cold.record(us)?
         };
-        *reasons.entry(d.reason.name()).or_default() += 1;
+        *b.reasons.entry(d.reason.name()).or_default() += 1;
         if let Some(g) = &d.generation {
-            tokens.0 += g.prompt_tokens;
-            tokens.1 += g.prompt_tokens - g.cached_tokens;
-            tokens.2 += g.generated;
+            b.tokens.0 += g.prompt_tokens;
+            b.tokens.1 += g.prompt_tokens - g.cached_tokens;
+            b.tokens.2 += g.generated;
         }
     }
+    Ok(b)
+}
+
+/// The latency lines (ms) and the answers and tokens line.
+fn print_bench(b: &Bench, requests: usize) {
     let q = |h: &hdrhistogram::Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
-    println!(
-        "model {} | threads {} | load {load_ms} ms | {} requests, deadline {deadline_ms} ms",
-        cfg.llm.model, cfg.llm.threads, requests
-    );
-    for (name, h) in [("warm prefix", &warm), ("cold prefix", &cold)] {
+    for (name, h) in [("warm prefix", &b.warm), ("cold prefix", &b.cold)] {
         if h.is_empty() {
             continue;
         }
@@ -514,38 +549,39 @@ fn bench(
             h.max() as f64 / 1000.0
         );
     }
-    let n = requests.max(1);
+    let n = requests.max(1) as f64;
     println!(
-        "answers: {reasons:?}; mean tokens per request: prompt {:.0} (evaluated {:.0}), generated {:.1}; rss {} MiB",
-        tokens.0 as f64 / n as f64,
-        tokens.1 as f64 / n as f64,
-        tokens.2 as f64 / n as f64,
+        "answers: {:?}; mean tokens per request: prompt {:.0} (evaluated {:.0}), generated {:.1}; rss {} MiB",
+        b.reasons,
+        b.tokens.0 as f64 / n,
+        b.tokens.1 as f64 / n,
+        b.tokens.2 as f64 / n,
         rss_kb() / 1024
     );
-    if let Some(path) = report {
-        let hist = |h: &hdrhistogram::Histogram<u64>| {
-            format!(
-                "{{\"count\":{},\"p50\":{},\"p90\":{},\"p99\":{},\"max\":{}}}",
-                h.len(),
-                h.value_at_quantile(0.5),
-                h.value_at_quantile(0.9),
-                h.value_at_quantile(0.99),
-                h.max()
-            )
-        };
-        let reasons: Vec<String> = reasons.iter().map(|(k, v)| format!("\"{k}\":{v}")).collect();
-        let json = format!(
-            "{{\"model\":\"{}\",\"threads\":{},\"requests\":{requests},\"deadline_ms\":{deadline_ms},\"warm_us\":{},\"cold_us\":{},\"answers\":{{{}}},\"rss_kb\":{}}}\n",
-            cfg.llm.model,
-            cfg.llm.threads,
-            hist(&warm),
-            hist(&cold),
-            reasons.join(","),
-            rss_kb()
-        );
-        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
-    }
-    Ok(())
+}
+
+/// `bench --report`'s JSON: the model, threads, requests, deadline, warm and
+/// cold latency (count, p50, p90, p99, max, µs), answers by reason, RSS.
+fn bench_report(llm: &LlmConfig, requests: usize, deadline_ms: u64, b: &Bench, rss_kb: u64) -> serde_json::Value {
+    let hist = |h: &hdrhistogram::Histogram<u64>| {
+        serde_json::json!({
+            "count": h.len(),
+            "p50": h.value_at_quantile(0.5),
+            "p90": h.value_at_quantile(0.9),
+            "p99": h.value_at_quantile(0.99),
+            "max": h.max(),
+        })
+    };
+    serde_json::json!({
+        "model": llm.model,
+        "threads": llm.threads,
+        "requests": requests,
+        "deadline_ms": deadline_ms,
+        "warm_us": hist(&b.warm),
+        "cold_us": hist(&b.cold),
+        "answers": b.reasons,
+        "rss_kb": rss_kb,
+    })
 }
 
 /// KV snapshots (3–10 MB each) get mappings of their own, so that a freed
@@ -571,4 +607,32 @@ fn main() -> anyhow::Result<()> {
         error!(error = format!("{e:#}"), "llm-worker failed");
     }
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bench_report_is_json_whatever_the_model_path_holds() {
+        let mut b = Bench {
+            warm: hdrhistogram::Histogram::new(3).unwrap(),
+            cold: hdrhistogram::Histogram::new(3).unwrap(),
+            reasons: [("model", 2), ("deadline", 1)].into_iter().collect(),
+            tokens: (0, 0, 0),
+        };
+        b.warm.record(180_000).unwrap();
+        b.warm.record(220_000).unwrap();
+        let llm = LlmConfig { model: r#"models/a "quoted" \ name.gguf"#.into(), ..LlmConfig::default() };
+        let text = bench_report(&llm, 3, 800, &b, 4096).to_string();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["model"], r#"models/a "quoted" \ name.gguf"#);
+        assert_eq!(v["requests"], 3);
+        assert_eq!(v["deadline_ms"], 800);
+        assert_eq!(v["warm_us"]["count"], 2);
+        assert_eq!(v["cold_us"]["count"], 0);
+        assert_eq!(v["answers"]["deadline"], 1);
+        assert_eq!(v["rss_kb"], 4096);
+        assert!(v["warm_us"]["p99"].as_u64().unwrap() >= 219_000);
+    }
 }
