@@ -381,39 +381,90 @@ impl Evaluator {
     }
 }
 
+/// The evaluator's subscriptions.
+struct Inputs {
+    advice: Subscriber<topic::Advice>,
+    outcomes: Subscriber<topic::Outcome>,
+    telemetry: Subscriber<topic::Telemetry>,
+    triggers: Subscriber<topic::Trigger>,
+    horizons: Subscriber<topic::Horizon>,
+}
+
+impl Inputs {
+    fn open(bus: &Bus) -> anyhow::Result<Self> {
+        Ok(Self {
+            advice: bus.subscriber()?,
+            outcomes: bus.subscriber()?,
+            telemetry: bus.subscriber()?,
+            triggers: bus.subscriber()?,
+            horizons: bus.subscriber()?,
+        })
+    }
+
+    /// Hands `ev` everything waiting: telemetry as it is read, then triggers
+    /// before advice before outcomes before horizons, since each depends on
+    /// the one before. False when a receive failed.
+    fn deliver(&self, ev: &mut Evaluator) -> bool {
+        let mut buf_t = Vec::new();
+        let mut buf_a = Vec::new();
+        let mut buf_o = Vec::new();
+        let mut buf_h = Vec::new();
+        let mut failed = false;
+        failed |= self.triggers.drain(|_, t| buf_t.push(*t)).is_err();
+        failed |= self.advice.drain(|_, a| buf_a.push(*a)).is_err();
+        failed |= self.outcomes.drain(|_, o| buf_o.push(*o)).is_err();
+        failed |= self.horizons.drain(|_, h| buf_h.push(*h)).is_err();
+        failed |= self.telemetry.drain(|_, t| ev.on_telemetry(t)).is_err();
+        buf_t.iter().for_each(|t| ev.on_trigger(t));
+        buf_a.iter().for_each(|a| ev.on_advice(a));
+        buf_o.iter().for_each(|o| ev.on_outcome(o));
+        buf_h.iter().for_each(|h| ev.on_horizon(h));
+        !failed
+    }
+
+    /// Samples lost on every subscription.
+    fn lost(&self) -> u64 {
+        self.advice.lost() + self.outcomes.lost() + self.telemetry.lost() + self.triggers.lost() + self.horizons.lost()
+    }
+}
+
+impl Evaluator {
+    /// An evaluator with nothing seen, its store opened if it can be.
+    fn new(cfg: Config, bus: &Bus) -> anyhow::Result<Self> {
+        let mut ev = Evaluator {
+            store: None,
+            store_retry: Every::new(Duration::from_secs(30)),
+            corrections: bus.publisher()?,
+            dependence: bus.publisher()?,
+            triggers: HashMap::new(),
+            pending: HashMap::new(),
+            labels: LabelRules::default(),
+            totals: Totals::default(),
+            window: Window::default(),
+            window_start: Instant::now(),
+            cfg,
+        };
+        ev.ensure_store();
+        Ok(ev)
+    }
+}
+
 fn run(cfg: Config) -> anyhow::Result<()> {
     let shutdown = Shutdown::install()?;
     let bus = Bus::open("feedback-evaluator", &cfg.bus).context("cannot join the bus")?;
-    let advice: Subscriber<topic::Advice> = bus.subscriber()?;
-    let outcomes: Subscriber<topic::Outcome> = bus.subscriber()?;
-    let telemetry: Subscriber<topic::Telemetry> = bus.subscriber()?;
-    let triggers: Subscriber<topic::Trigger> = bus.subscriber()?;
-    let horizons: Subscriber<topic::Horizon> = bus.subscriber()?;
+    let inputs = Inputs::open(&bus)?;
     let mut health = Health::new(&bus, "feedback-evaluator", Duration::from_millis(cfg.bus.heartbeat_ms))?;
     let mut report = Every::new(Duration::from_secs(cfg.feedback.report_every_s));
     report.ready();
-    let mut ev = Evaluator {
-        store: None,
-        store_retry: Every::new(Duration::from_secs(30)),
-        corrections: bus.publisher()?,
-        dependence: bus.publisher()?,
-        triggers: HashMap::new(),
-        pending: HashMap::new(),
-        labels: LabelRules::default(),
-        totals: Totals::default(),
-        window: Window::default(),
-        window_start: Instant::now(),
-        cfg,
-    };
-    ev.ensure_store();
+    let mut ev = Evaluator::new(cfg, &bus)?;
     let ws = bus.waitset()?;
     let attach = |l| ws.attach_notification(l).map_err(|e| anyhow::anyhow!("waitset: {e:?}"));
     let _g = [
-        attach(advice.listener())?,
-        attach(outcomes.listener())?,
-        attach(telemetry.listener())?,
-        attach(triggers.listener())?,
-        attach(horizons.listener())?,
+        attach(inputs.advice.listener())?,
+        attach(inputs.outcomes.listener())?,
+        attach(inputs.telemetry.listener())?,
+        attach(inputs.triggers.listener())?,
+        attach(inputs.horizons.listener())?,
     ];
     info!(namespace = %ev.cfg.bus.namespace, store = %ev.cfg.rag.path, "feedback-evaluator starting");
     while !shutdown.requested() {
@@ -421,24 +472,9 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         if let Err(e) = ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout) {
             warn!(error = ?e, "waitset");
         }
-        // Triggers before advice before outcomes: each depends on the one before.
-        let mut buf_t = Vec::new();
-        let mut buf_a = Vec::new();
-        let mut buf_o = Vec::new();
-        let mut buf_h = Vec::new();
-        let mut failed = false;
-        failed |= triggers.drain(|_, t| buf_t.push(*t)).is_err();
-        failed |= advice.drain(|_, a| buf_a.push(*a)).is_err();
-        failed |= outcomes.drain(|_, o| buf_o.push(*o)).is_err();
-        failed |= horizons.drain(|_, h| buf_h.push(*h)).is_err();
-        failed |= telemetry.drain(|_, t| ev.on_telemetry(t)).is_err();
-        if failed {
+        if !inputs.deliver(&mut ev) {
             warn!("bus receive failed");
         }
-        buf_t.iter().for_each(|t| ev.on_trigger(t));
-        buf_a.iter().for_each(|a| ev.on_advice(a));
-        buf_o.iter().for_each(|o| ev.on_outcome(o));
-        buf_h.iter().for_each(|h| ev.on_horizon(h));
         ev.prune();
         ev.ensure_store();
         if report.ready() {
@@ -446,10 +482,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         }
         if health.due() {
             let mut c = ev.counters();
-            c.push((
-                "bus_lost",
-                advice.lost() + outcomes.lost() + telemetry.lost() + triggers.lost() + horizons.lost(),
-            ));
+            c.push(("bus_lost", inputs.lost()));
             let s = if ev.store.is_some() && ev.totals.store_errors == 0 { state::OK } else { state::DEGRADED };
             health.beat(s, &c);
         }
