@@ -411,6 +411,42 @@ pub(crate) fn settle(
     }
 }
 
+/// The budgets that apply: a default budget over triggers does not apply to
+/// a capture that has none; one the user asked for does, and fails without
+/// samples.
+fn applicable_budgets(o: &ReplayOptions, triggers: u64) -> Vec<Budget> {
+    o.budgets
+        .iter()
+        .filter(|b| !o.default_budgets || triggers > 0 || !b.name.starts_with("trigger_to"))
+        .cloned()
+        .collect()
+}
+
+/// The report's `replay` section: what was replayed (capture, its metadata
+/// and damage, records, corruption asked for) and how fast it was sent.
+fn replay_section(
+    o: &ReplayOptions,
+    cap: &hybridnav_capture::Capture,
+    records: usize,
+    sent: &Sent,
+    frames_sent: u64,
+) -> anyhow::Result<BTreeMap<&'static str, serde_json::Value>> {
+    let mut replay = BTreeMap::new();
+    replay.insert("capture", o.file.display().to_string().into());
+    replay.insert("metadata", serde_json::to_value(&cap.metadata)?);
+    replay.insert("records", records.into());
+    replay.insert("speed", o.speed.map_or("max".into(), |s| s.into()));
+    replay.insert("send_time_s", sent.seconds.into());
+    let rate = if sent.seconds > 0.0 { frames_sent as f64 / sent.seconds } else { 0.0 };
+    replay.insert("frame_rate_hz", rate.into());
+    replay.insert("capture_damaged", cap.damaged.clone().map_or(serde_json::Value::Null, Into::into));
+    replay.insert("capture_damage", serde_json::to_value(cap.damage)?);
+    if let Some(c) = &o.corrupt {
+        replay.insert("corrupt", serde_json::to_value(c)?);
+    }
+    Ok(replay)
+}
+
 /// Replays; returns the report (check `ok`).
 pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let cap = hybridnav_capture::read(&o.file).with_context(|| format!("cannot read capture {}", o.file.display()))?;
@@ -439,15 +475,7 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     time_controller(sent.policy, &sent.distances, &mut lat)?;
 
     let frames_ingested = ing.ingested();
-    // A default budget over triggers does not apply to a capture that has none;
-    // one the user asked for does, and fails without samples.
-    let applicable: Vec<_> = o
-        .budgets
-        .iter()
-        .filter(|b| !o.default_budgets || sent.triggers > 0 || !b.name.starts_with("trigger_to"))
-        .cloned()
-        .collect();
-    let budgets = check(&applicable, &lat);
+    let budgets = check(&applicable_budgets(o, sent.triggers), &lat);
     let unanswered = answers.open.len() as u64;
     let finals_missing = answers.finals.len() as u64;
     let ok = budgets.iter().all(|b| b.ok)
@@ -456,19 +484,7 @@ pub fn run(o: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         && finals_missing == 0
         && errors >= expected_bad_frames
         && service_restarts == 0;
-    let mut replay = BTreeMap::new();
-    replay.insert("capture", o.file.display().to_string().into());
-    replay.insert("metadata", serde_json::to_value(&cap.metadata)?);
-    replay.insert("records", records.len().into());
-    replay.insert("speed", o.speed.map_or("max".into(), |s| s.into()));
-    replay.insert("send_time_s", sent.seconds.into());
-    let rate = if sent.seconds > 0.0 { ing.sent as f64 / sent.seconds } else { 0.0 };
-    replay.insert("frame_rate_hz", rate.into());
-    replay.insert("capture_damaged", cap.damaged.clone().map_or(serde_json::Value::Null, Into::into));
-    replay.insert("capture_damage", serde_json::to_value(cap.damage)?);
-    if let Some(c) = &o.corrupt {
-        replay.insert("corrupt", serde_json::to_value(c)?);
-    }
+    let replay = replay_section(o, &cap, records.len(), &sent, ing.sent)?;
     Ok(ReplayReport {
         frames_sent: ing.sent,
         frames_ingested,
