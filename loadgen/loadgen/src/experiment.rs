@@ -195,6 +195,11 @@ impl ExperimentArgs {
         Ok(())
     }
 
+    /// The situations `--situations` enables, each once, in priority order.
+    fn enabled_situations(&self) -> Vec<Situation> {
+        Situation::ALL.into_iter().filter(|s| self.situations.contains(s)).collect()
+    }
+
     /// The controller of every cell: the firmware's defaults, asking for help
     /// only in `--situations`.
     fn controller(&self) -> ControllerConfig {
@@ -918,8 +923,9 @@ fn setup_md(a: &ExperimentArgs) -> String {
         a.store_episodes,
         a.seed
     );
-    if a.situations.len() < Situation::ALL.len() {
-        let names: Vec<&str> = a.situations.iter().map(|s| s.name()).collect();
+    let enabled = a.enabled_situations();
+    if enabled.len() < Situation::ALL.len() {
+        let names: Vec<&str> = enabled.iter().map(|s| s.name()).collect();
         let _ = writeln!(md, "Advice asked for only in: {} (`--situations`).\n", names.join(", "));
     }
     md
@@ -1178,7 +1184,9 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         &serde_json::json!({
             "train_maps": a.train_maps, "measured_maps": a.maps, "seed": a.seed,
             "episodes_per_map": a.episodes, "train_episodes": a.train_episodes, "store_episodes": a.store_episodes,
-            "model": svc.llm.model, "cells": cells, "comparisons": cmp, "learning_curve": curve,
+            "model": svc.llm.model,
+            "situations": a.enabled_situations().iter().map(|s| s.name()).collect::<Vec<_>>(),
+            "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
             "wall_time_s": wall_s,
             "runs": plan.reports,
@@ -1232,6 +1240,26 @@ mod tests {
         for v in &cells {
             assert_eq!(v.controller.decision.situation_enabled, want, "{}", v.name);
         }
+        // The ablation cells, and what training, store filling and the
+        // learning curve start from.
+        let plan = Plan {
+            a: args(&["--situations", "high_risk_avoidance,adaptive_speed"]),
+            svc: Config::default(),
+            rows: Vec::new(),
+            reports: BTreeMap::new(),
+            calibrations: BTreeMap::new(),
+            fill_latency_ms: BTreeMap::new(),
+            t0: Instant::now(),
+        };
+        for ab in <Ablation as clap::ValueEnum>::value_variants() {
+            let v = plan.ablation(*ab, ScenarioArg::Static);
+            assert_eq!(v.controller.decision.situation_enabled, want, "{}", v.name);
+        }
+        let map = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../maps/barn-dev/barn_1.yaml"));
+        let base = plan.base(&map, ScenarioArg::Static, PathBuf::from("unused")).unwrap();
+        assert_eq!(base.controller.decision.situation_enabled, want, "base");
+        let repeated = args(&["--situations", "adaptive_speed,high_risk_avoidance,adaptive_speed"]);
+        assert_eq!(repeated.enabled_situations(), [Situation::HighRiskAvoidance, Situation::AdaptiveSpeed]);
         let bad = Cli::try_parse_from(["experiment", "--situations", "speed"]).err().unwrap().to_string();
         assert!(bad.contains("unknown situation 'speed'"), "{bad}");
         assert!(Cli::try_parse_from(["experiment", "--situations", ""]).is_err(), "an empty list is refused");

@@ -403,8 +403,8 @@ impl Inputs {
 
     /// Hands `ev` everything waiting: telemetry as it is read, then triggers
     /// before advice before outcomes before horizons, since each depends on
-    /// the one before. False when a receive failed.
-    fn deliver(&self, ev: &mut Evaluator) -> bool {
+    /// the one before. A failed receive is logged and the rest delivered.
+    fn deliver(&self, ev: &mut Evaluator) {
         let mut buf_t = Vec::new();
         let mut buf_a = Vec::new();
         let mut buf_o = Vec::new();
@@ -415,11 +415,13 @@ impl Inputs {
         failed |= self.outcomes.drain(|_, o| buf_o.push(*o)).is_err();
         failed |= self.horizons.drain(|_, h| buf_h.push(*h)).is_err();
         failed |= self.telemetry.drain(|_, t| ev.on_telemetry(t)).is_err();
+        if failed {
+            warn!("bus receive failed");
+        }
         buf_t.iter().for_each(|t| ev.on_trigger(t));
         buf_a.iter().for_each(|a| ev.on_advice(a));
         buf_o.iter().for_each(|o| ev.on_outcome(o));
         buf_h.iter().for_each(|h| ev.on_horizon(h));
-        !failed
     }
 
     /// Samples lost on every subscription.
@@ -472,9 +474,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
         if let Err(e) = ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout) {
             warn!(error = ?e, "waitset");
         }
-        if !inputs.deliver(&mut ev) {
-            warn!("bus receive failed");
-        }
+        inputs.deliver(&mut ev);
         ev.prune();
         ev.ensure_store();
         if report.ready() {

@@ -560,8 +560,9 @@ fn print_bench(b: &Bench, requests: usize) {
     );
 }
 
-/// `bench --report`'s JSON: the model, threads, requests, deadline, warm and
-/// cold latency (count, p50, p90, p99, max, µs), answers by reason, RSS.
+/// `bench --report-json`'s JSON: the model, threads, requests, deadline, warm and
+/// cold latency (count, p50, p90, p99, max, µs), answers by reason, RSS
+/// (keys as before serde_json wrote it; serde_json sorts them).
 fn bench_report(llm: &LlmConfig, requests: usize, deadline_ms: u64, b: &Bench, rss_kb: u64) -> serde_json::Value {
     let hist = |h: &hdrhistogram::Histogram<u64>| {
         serde_json::json!({
