@@ -164,13 +164,10 @@ pub struct ExperimentArgs {
     /// cell (comma-separated names as in the protocol: high_risk_avoidance,
     /// deadlock_resolution, navigation_optimization, q_table_enhancement,
     /// adaptive_exploration, learning_rate_optimization, adaptive_speed).
-    #[arg(long, value_delimiter = ',', value_parser = parse_situation, default_value = ALL_SITUATIONS)]
+    /// Default: all seven.
+    #[arg(long, value_delimiter = ',', value_parser = parse_situation)]
     situations: Vec<Situation>,
 }
-
-/// Every situation's name, the default of `--situations`.
-const ALL_SITUATIONS: &str = "high_risk_avoidance,deadlock_resolution,navigation_optimization,q_table_enhancement,\
-                              adaptive_exploration,learning_rate_optimization,adaptive_speed";
 
 fn parse_situation(name: &str) -> Result<Situation, String> {
     Situation::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| {
@@ -195,9 +192,10 @@ impl ExperimentArgs {
         Ok(())
     }
 
-    /// The situations `--situations` enables, each once, in priority order.
+    /// The situations `--situations` enables (all seven without it), each
+    /// once, in priority order.
     fn enabled_situations(&self) -> Vec<Situation> {
-        Situation::ALL.into_iter().filter(|s| self.situations.contains(s)).collect()
+        Situation::ALL.into_iter().filter(|s| self.situations.is_empty() || self.situations.contains(s)).collect()
     }
 
     /// The controller of every cell: the firmware's defaults, asking for help
@@ -205,7 +203,7 @@ impl ExperimentArgs {
     fn controller(&self) -> ControllerConfig {
         let mut c = ControllerConfig::default();
         c.decision.situation_enabled = [false; Situation::ALL.len()];
-        for s in &self.situations {
+        for s in self.enabled_situations() {
             c.decision.situation_enabled[s.index()] = true;
         }
         c
