@@ -235,8 +235,8 @@ pub struct Decisions {
     advice: HashMap<u32, (AdviceSource, String)>,
     rules: LabelRules,
     episode: usize,
-    /// The rules' speed table (`llm.rules_speed`); `None` is the default.
-    rules_speed: Option<[f32; 3]>,
+    /// The rules' settings (`llm.rules_speed`, `llm.rules_deadlock_steps`).
+    rules_settings: hybridnav_advice::Rules,
 }
 
 fn source_name(s: AdviceSource) -> &'static str {
@@ -244,10 +244,10 @@ fn source_name(s: AdviceSource) -> &'static str {
 }
 
 impl Decisions {
-    /// Records the rules' answer with this speed table (`llm.rules_speed` of
-    /// the services measured) instead of the default one.
-    pub fn set_rules_speed(&mut self, speeds: [f32; 3]) {
-        self.rules_speed = Some(speeds);
+    /// Records the rules' answer with these settings (those of the services
+    /// measured) instead of the default ones.
+    pub fn set_rules(&mut self, rules: hybridnav_advice::Rules) {
+        self.rules_settings = rules;
     }
 
     /// Sets the episode the next triggers belong to.
@@ -273,10 +273,7 @@ impl Decisions {
             good: None,
             score: None,
             end: None,
-            rules_advice: Some(crate::oracle::rules_advice(
-                t,
-                self.rules_speed.unwrap_or(hybridnav_config::DEFAULT_RULES_SPEED),
-            )),
+            rules_advice: Some(crate::oracle::rules_advice(t, &self.rules_settings)),
             model_advice: None,
             oracle: None,
             model_margin: None,
@@ -389,20 +386,24 @@ mod tests {
     }
 
     #[test]
-    fn the_rules_column_uses_the_configured_speed_table() {
-        let t =
-            samples::all(Policy::QLearning).into_iter().find(|t| t.situation() == Situation::AdaptiveSpeed).unwrap();
-        let recorded = |speeds: Option<[f32; 3]>| {
+    fn the_rules_column_uses_the_configured_rules() {
+        let of = |s: Situation| samples::all(Policy::QLearning).into_iter().find(|t| t.situation() == s).unwrap();
+        let recorded = |t: &Trigger, rules: Option<hybridnav_advice::Rules>| {
             let mut d = Decisions::default();
-            if let Some(s) = speeds {
-                d.set_rules_speed(s);
+            if let Some(r) = rules {
+                d.set_rules(r);
             }
-            d.trigger(&t, 0);
+            d.trigger(t, 0);
             d.records()[0].rules_advice.clone().unwrap()
         };
-        let default = recorded(None);
-        assert_eq!(default, recorded(Some(hybridnav_config::DEFAULT_RULES_SPEED)));
-        assert_ne!(default, recorded(Some([0.2, 0.3, 0.4])), "{default}");
+        let default = hybridnav_advice::Rules::default();
+        for s in [Situation::AdaptiveSpeed, Situation::DeadlockResolution] {
+            let t = of(s);
+            let d = recorded(&t, None);
+            assert_eq!(d, recorded(&t, Some(default)));
+            let changed = hybridnav_advice::Rules { speeds: [0.2, 0.3, 0.4], deadlock_steps: 1 };
+            assert_ne!(d, recorded(&t, Some(changed)), "{s:?}: {d}");
+        }
     }
 
     #[test]

@@ -160,10 +160,11 @@ pub fn label_trigger(
     })
 }
 
-/// The advice the rule-based advisor gives to `t` with the speed table
-/// `speeds` (`llm.rules_speed`), as [`describe`] writes it.
-pub fn rules_advice(t: &Trigger, speeds: [f32; 3]) -> String {
-    let a: Answer = hybridnav_advice::fallback_with(t, speeds);
+/// The advice the rule-based advisor with the settings `rules`
+/// (`llm.rules_speed`, `llm.rules_deadlock_steps`) gives to `t`, as
+/// [`describe`] writes it.
+pub fn rules_advice(t: &Trigger, rules: &hybridnav_advice::Rules) -> String {
+    let a: Answer = hybridnav_advice::fallback_with(t, rules);
     describe(&to_advice(t, &a, 1, 0, AdviceSource::Fallback))
 }
 

@@ -402,7 +402,7 @@ fn start_services(o: &SimOptions) -> anyhow::Result<Services> {
         }
     };
     let mut link = McuLink::new(link, window, &o.service_config.feedback, o.realtime, o.inject_garbage, o.seed);
-    link.decisions.set_rules_speed(o.service_config.llm.rules_speed);
+    link.decisions.set_rules(hybridnav_advice::Rules::from(&o.service_config.llm));
     if let Some((set, _)) = &started {
         link.follow_advice(&set.config.bus)?;
     }

@@ -9,7 +9,7 @@
 //! its [`FallbackReason`].
 
 use crate::engine::{Engine, EngineError, Generation};
-use hybridnav_advice::{Answer, candidates, fallback_with, parse, to_advice};
+use hybridnav_advice::{Answer, Rules, candidates, fallback_with, parse, to_advice};
 use hybridnav_bus::{FallbackReason, PromptRequest, now_ns};
 use hybridnav_config::{Choice, LlmConfig};
 use hybridnav_protocol::{Advice, AdviceSource, Trigger};
@@ -162,7 +162,7 @@ pub struct Decision {
     pub margin: Option<f32>,
 }
 
-/// What the rules answer, as a decision (`cfg.rules_speed` for AdaptiveSpeed).
+/// What the rules answer, as a decision (with `cfg`'s rules settings).
 fn rules_decision(
     t: &Trigger,
     cfg: &LlmConfig,
@@ -171,7 +171,7 @@ fn rules_decision(
     reason: FallbackReason,
     source: AdviceSource,
 ) -> Decision {
-    let a = fallback_with(t, cfg.rules_speed);
+    let a = fallback_with(t, &Rules::from(cfg));
     Decision {
         advice: to_advice(t, &a, advice_id, round, source),
         answer: a.text(),

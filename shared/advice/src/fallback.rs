@@ -5,7 +5,7 @@
 //! | situation | rule |
 //! |---|---|
 //! | HighRiskAvoidance | turn toward the more open of front-left/front-right (ties: toward the goal); stop if both sides are close |
-//! | DeadlockResolution | turn twice toward the more open side (the other side if that one is close), then forward — or a third turn when the front is close; stop if both sides are close |
+//! | DeadlockResolution | turn twice toward the more open side (the other side if that one is close), then forward — or a third turn when the front is close; stop if both sides are close (`llm.rules_deadlock_steps` = 1: the first turn alone; default 3, the whole sequence) |
 //! | NavigationOptimization | forward when the front is Far and the goal within ±45°; else turn toward the goal if that side is not close; else toward the more open side |
 //! | QTableEnhancement | each listed entry: raise if its action is safe in its state, lower if it drives toward a close reading |
 //! | AdaptiveExploration | increase when the recent mean rewards are flat (spread < 0.02) and negative, else decrease |
@@ -23,23 +23,51 @@ fn safe_turn(t: &Trigger, preferred: Action) -> Action {
     [preferred, other].into_iter().find(|a| allowed.contains(a)).unwrap_or(Action::Stop)
 }
 
-/// The fallback answer to `t`, decided on its [`crate::facts`], with the
-/// default speed table ([`hybridnav_config::DEFAULT_RULES_SPEED`]).
-pub fn fallback(t: &Trigger) -> Answer {
-    fallback_with(t, hybridnav_config::DEFAULT_RULES_SPEED)
+/// The settings of the rule-based advisor (`llm.rules_speed`,
+/// `llm.rules_deadlock_steps`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rules {
+    /// AdaptiveSpeed's answers at high, medium and low obstacle density.
+    pub speeds: [f32; 3],
+    /// How a deadlock is answered: 1 is the single turn toward the more open
+    /// side, anything else the whole turn, turn, forward sequence (the
+    /// config allows 1 or 3: a two-step answer is not among the
+    /// [`crate::candidates`] that the oracle and the model choose from).
+    pub deadlock_steps: u8,
 }
 
-/// The fallback answer to `t` with `speeds` answering AdaptiveSpeed at high,
-/// medium and low obstacle density.
-pub fn fallback_with(t: &Trigger, speeds: [f32; 3]) -> Answer {
+impl Default for Rules {
+    fn default() -> Self {
+        Rules {
+            speeds: hybridnav_config::DEFAULT_RULES_SPEED,
+            deadlock_steps: hybridnav_config::DEFAULT_RULES_DEADLOCK_STEPS,
+        }
+    }
+}
+
+impl From<&hybridnav_config::LlmConfig> for Rules {
+    fn from(c: &hybridnav_config::LlmConfig) -> Self {
+        Rules { speeds: c.rules_speed, deadlock_steps: c.rules_deadlock_steps }
+    }
+}
+
+/// The fallback answer to `t`, decided on its [`crate::facts`], with the
+/// default [`Rules`].
+pub fn fallback(t: &Trigger) -> Answer {
+    fallback_with(t, &Rules::default())
+}
+
+/// The fallback answer to `t` with the settings `rules`.
+pub fn fallback_with(t: &Trigger, rules: &Rules) -> Answer {
     let f = facts(t);
     let allowed = allowed_actions(t);
+    let speeds = rules.speeds;
     match &t.context {
         TriggerContext::HighRiskAvoidance { .. } => Answer::Action(safe_turn(t, f.more_open)),
         TriggerContext::DeadlockResolution { .. } => {
             let turn = safe_turn(t, f.more_open);
             let last = if allowed.contains(&Action::Forward) { Action::Forward } else { turn };
-            Answer::Actions(vec![turn, turn, last])
+            Answer::Actions(if rules.deadlock_steps <= 1 { vec![turn] } else { vec![turn, turn, last] })
         }
         TriggerContext::NavigationOptimization { .. } => {
             if f.clear_toward_goal && allowed.contains(&Action::Forward) {
@@ -93,6 +121,19 @@ mod tests {
         assert_eq!(fallback(&trigger([60, 100, 150], Policy::QLearning, ctx())), Answer::Action(Action::Stop));
     }
 
+    #[test]
+    fn deadlock_steps_choose_the_single_turn_or_the_whole_sequence() {
+        let mut t =
+            all(Policy::QLearning).into_iter().find(|t| t.situation() == Situation::DeadlockResolution).unwrap();
+        // left more open, front medium: turn left, turn left, forward.
+        t.distances_mm = [300, 900, 300];
+        let with = |n| fallback_with(&t, &Rules { deadlock_steps: n, ..Rules::default() });
+        assert_eq!(fallback(&t), Answer::Actions(vec![Action::Left, Action::Left, Action::Forward]));
+        assert_eq!(with(3), fallback(&t));
+        assert_eq!(with(1), Answer::Actions(vec![Action::Left]));
+        assert!(crate::candidates(&t).contains(&with(1)));
+    }
+
     /// Every band combination of the three readings, each situation, both policies.
     fn every_banded_trigger() -> Vec<Trigger> {
         let mm = [60u16, 300, 900];
@@ -144,7 +185,8 @@ mod tests {
         assert_eq!(fallback(of(Situation::AdaptiveExploration)), Answer::Exploration(Change::Increase));
         assert_eq!(fallback(of(Situation::LearningRateOptimization)), Answer::LearningRate(Change::Decrease));
         assert_eq!(fallback(of(Situation::AdaptiveSpeed)), Answer::Speed(0.5));
-        assert_eq!(fallback_with(of(Situation::AdaptiveSpeed), [0.3, 0.4, 0.9]), Answer::Speed(0.3));
+        let slow = Rules { speeds: [0.3, 0.4, 0.9], ..Rules::default() };
+        assert_eq!(fallback_with(of(Situation::AdaptiveSpeed), &slow), Answer::Speed(0.3));
         match fallback(of(Situation::QTableEnhancement)) {
             // state 12 = front medium / left medium / right close: forward is safe;
             // state 40 = all medium: left is safe.

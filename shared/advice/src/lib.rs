@@ -27,7 +27,7 @@ pub mod prompt;
 
 pub use answer::{Answer, AnswerError, Change, parse, to_advice};
 pub use candidates::candidates;
-pub use fallback::{fallback, fallback_with};
+pub use fallback::{Rules, fallback, fallback_with};
 pub use grammar::{Grammar, grammar, is_complete};
 pub use prompt::{
     Example, Prompt, SYSTEM_PROMPT, correction_prompt, correction_prompt_with, prefixes, prompt, prompt_with,

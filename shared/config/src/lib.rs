@@ -170,6 +170,11 @@ pub struct LlmConfig {
     /// The rule-based advisor's AdaptiveSpeed answers (share of top speed) at
     /// high, medium and low obstacle density. Default `[0.5, 0.7, 1.0]`.
     pub rules_speed: [f32; 3],
+    /// How many steps of the rule-based advisor's DeadlockResolution sequence
+    /// (turn toward the more open side, turn again, then forward) it answers:
+    /// 1, the single turn, or 3, the whole sequence (two steps are not among
+    /// the candidate answers the oracle and the model choose from). Default 3.
+    pub rules_deadlock_steps: u8,
     /// How the model answers: `score` ranks the candidate answers by the
     /// model's own probabilities at the end of the prompt (one evaluation, no
     /// generation) where the candidates' first tokens tell them apart, and
@@ -210,6 +215,10 @@ pub struct LlmConfig {
 /// obstacle density: the default of `llm.rules_speed`, and what
 /// `hybridnav_advice::fallback` answers.
 pub const DEFAULT_RULES_SPEED: [f32; 3] = [0.5, 0.7, 1.0];
+
+/// The default of `llm.rules_deadlock_steps`: the rules answer a deadlock
+/// with the whole turn, turn, forward sequence.
+pub const DEFAULT_RULES_DEADLOCK_STEPS: u8 = 3;
 
 /// An `llm.min_margin` at or above this means "never the model" for that
 /// situation: the rules answer at once, the model does not run.
@@ -257,6 +266,7 @@ impl Default for LlmConfig {
                 .to_vec(),
             rules_delay_ms: 0,
             rules_speed: DEFAULT_RULES_SPEED,
+            rules_deadlock_steps: DEFAULT_RULES_DEADLOCK_STEPS,
             choice: Choice::Score,
             min_margin: std::collections::BTreeMap::new(),
             lora: String::new(),
@@ -565,6 +575,8 @@ impl Config {
             check(m.is_finite() && *m >= 0.0, "llm.min_margin", || format!("{n}: must be a number >= 0, got {m}"))?;
         }
         range("llm.rules_delay_ms", self.llm.rules_delay_ms, 0, 10_000)?;
+        let steps = self.llm.rules_deadlock_steps;
+        check(matches!(steps, 1 | 3), "llm.rules_deadlock_steps", || format!("must be 1 or 3, got {steps}"))?;
         for v in self.llm.rules_speed {
             check(v.is_finite() && v > 0.0 && v <= 1.0, "llm.rules_speed", || format!("must be in (0, 1], got {v}"))?;
         }
@@ -644,6 +656,8 @@ mod tests {
         assert!(e.starts_with("bus.namespace"), "{e}");
         let e = Config::from_toml("[log]\nformat = \"xml\"\n", "x.toml").unwrap_err().to_string();
         assert!(e.contains("format") || e.contains("xml"), "{e}");
+        let e = Config::from_toml("[llm]\nrules_deadlock_steps = 2\n", "x.toml").unwrap_err().to_string();
+        assert_eq!(e, "llm.rules_deadlock_steps: must be 1 or 3, got 2");
     }
 
     #[test]
