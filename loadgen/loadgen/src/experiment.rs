@@ -167,6 +167,10 @@ pub struct ExperimentArgs {
     /// Default: all seven.
     #[arg(long, value_delimiter = ',', value_parser = parse_situation)]
     situations: Vec<Situation>,
+    /// High-risk avoidance fires at a reading at or below this, mm, in every
+    /// advised cell. Default: the firmware's (80).
+    #[arg(long)]
+    critical_mm: Option<u16>,
 }
 
 fn parse_situation(name: &str) -> Result<Situation, String> {
@@ -189,6 +193,9 @@ impl ExperimentArgs {
         if let Some(m) = self.maps.iter().find(|m| self.train_maps.contains(m)) {
             bail!("{} is both a training and a measured map: the split must be disjoint", m.display());
         }
+        if self.critical_mm == Some(0) {
+            bail!("--critical-mm is 0: high-risk avoidance would never fire");
+        }
         Ok(())
     }
 
@@ -205,6 +212,9 @@ impl ExperimentArgs {
         c.decision.situation_enabled = [false; Situation::ALL.len()];
         for s in self.enabled_situations() {
             c.decision.situation_enabled[s.index()] = true;
+        }
+        if let Some(mm) = self.critical_mm {
+            c.decision.critical_mm = mm;
         }
         c
     }
@@ -926,6 +936,9 @@ fn setup_md(a: &ExperimentArgs) -> String {
         let names: Vec<&str> = enabled.iter().map(|s| s.name()).collect();
         let _ = writeln!(md, "Advice asked for only in: {} (`--situations`).\n", names.join(", "));
     }
+    if let Some(mm) = a.critical_mm {
+        let _ = writeln!(md, "High-risk avoidance fires at a reading of {mm} mm or less (`--critical-mm`).\n");
+    }
     md
 }
 
@@ -1221,6 +1234,7 @@ mod tests {
         let err = |extra: &[&str]| args(extra).check().unwrap_err().to_string();
         assert!(err(&["--episodes", "0"]).contains("--episodes is 0"));
         assert!(err(&["--maps", "a.yaml", "--train-maps", "b.yaml,a.yaml"]).contains("a.yaml is both"));
+        assert!(err(&["--critical-mm", "0"]).contains("--critical-mm is 0"));
         let mut empty = args(&[]);
         empty.maps.clear();
         assert!(empty.check().unwrap_err().to_string().contains("--maps is empty"));
@@ -1230,6 +1244,8 @@ mod tests {
     fn the_situations_flag_decides_where_every_cell_may_ask_for_help() {
         let enabled = |a: &ExperimentArgs| a.controller().decision.situation_enabled;
         assert_eq!(enabled(&args(&[])), [true; 7], "all seven by default");
+        assert_eq!(args(&[]).controller().decision.critical_mm, 80, "the firmware's threshold by default");
+        assert_eq!(args(&["--critical-mm", "120"]).controller().decision.critical_mm, 120);
         let a = args(&["--situations", "high_risk_avoidance,adaptive_speed", "--methods", "q-llm,dqn-llm"]);
         let want = [true, false, false, false, false, false, true];
         assert_eq!(enabled(&a), want);

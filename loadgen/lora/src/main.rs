@@ -171,6 +171,8 @@ fn main() -> anyhow::Result<()> {
         lora: None,
         prefix_cache: None,
         prefix_cache_mb: 0,
+        // The adapter is trained on candidates whose first tokens differ.
+        walk: false,
     };
     let engine = LlamaEngine::load(&a.model, SYSTEM_PROMPT, cfg).context("loading the model")?;
     let mut probe = Probe::load(&a.model, 2048, a.threads).context("loading the model's probe")?;

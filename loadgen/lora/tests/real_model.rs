@@ -23,7 +23,15 @@ fn engine(lora: Option<(PathBuf, f32)>) -> LlamaEngine {
     LlamaEngine::load(
         &model(),
         SYSTEM_PROMPT,
-        EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora, prefix_cache: None, prefix_cache_mb: 0 },
+        EngineConfig {
+            threads: 2,
+            context: 2048,
+            max_tokens: 48,
+            lora,
+            prefix_cache: None,
+            prefix_cache_mb: 0,
+            walk: false,
+        },
     )
     .expect("the default model is installed by make model")
 }

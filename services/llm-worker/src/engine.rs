@@ -75,6 +75,10 @@ pub struct EngineConfig {
     /// What the prefix cache is cut back to when the engine loads, MiB (0: no
     /// limit), least recently used first ([`crate::prefix_store::prune`]).
     pub prefix_cache_mb: u64,
+    /// Where candidates share their first tokens, [`Engine::score`] walks
+    /// their tokens ([`walk`], `llm.choice = "walk"`) instead of answering
+    /// `None` (which makes the caller generate).
+    pub walk: bool,
 }
 
 /// How [`Engine::warm`] made a prefix warm.
@@ -109,9 +113,12 @@ pub struct Generation {
 pub struct Scored {
     /// Index of the most probable candidate.
     pub best: usize,
-    /// Log-probability of each candidate's first token (they all differ).
+    /// Each candidate's log-probability at the tokens where it parted from
+    /// the others, summed ([`walk`]); where the first tokens all differ, that
+    /// of its first token.
     pub logprobs: Vec<f32>,
-    /// Best minus second-best log-probability (infinite with one candidate).
+    /// Best minus second-best log-probability where the choice was made; over
+    /// several branch points, the smallest (infinite with one candidate).
     pub margin: f32,
     /// Tokens of the rendered prompt.
     pub prompt_tokens: usize,
@@ -136,6 +143,75 @@ pub fn rank(logits: &[f32], ids: &[usize]) -> Option<(usize, Vec<f32>, f32)> {
     Some((best, lp.clone(), lp[best] - second))
 }
 
+/// The choice of [`walk`]: which continuation, the log-probabilities it
+/// compared (see [`Scored::logprobs`]) and its margin.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Walked {
+    /// Index of the chosen continuation.
+    pub best: usize,
+    /// Per continuation, its log-probabilities at the branch points it reached, summed.
+    pub logprobs: Vec<f32>,
+    /// The smallest best-minus-second margin over the branch points passed.
+    pub margin: f32,
+}
+
+/// Chooses among candidate continuations (token ids) as greedy generation
+/// restricted to them would: from `first`, the logits at the end of the
+/// prompt, the likeliest of the next tokens the candidates still in the
+/// running continue with; those that continue otherwise drop out; and so on
+/// until one is left. Tokens every remaining candidate shares need no choice:
+/// `extend(tokens)` evaluates the chosen path's tokens not yet evaluated (the
+/// shared run and the token chosen before it, in one batch) and returns the
+/// logits after the last. Where the first tokens all differ this is one
+/// ranking of `first` and `extend` is never called.
+///
+/// Written here because it is a search over this engine's own KV state;
+/// llama.cpp's grammar sampler would need a decode per token, forced or not.
+/// `Ok(None)` when no token can decide: a candidate ends where another goes
+/// on, two are the same, or the logits are not finite.
+pub fn walk<E>(
+    conts: &[Vec<usize>],
+    first: &[f32],
+    mut extend: impl FnMut(&[usize]) -> Result<Vec<f32>, E>,
+) -> Result<Option<Walked>, E> {
+    let mut alive: Vec<usize> = (0..conts.len()).collect();
+    let mut logprobs = vec![0.0f32; conts.len()];
+    let mut margin = f32::INFINITY;
+    let mut owned: Option<Vec<f32>> = None;
+    let (mut depth, mut evaluated) = (0usize, 0usize);
+    while alive.len() > 1 {
+        // The tokens every candidate still running shares.
+        loop {
+            let Some(next) = alive.iter().map(|&i| conts[i].get(depth).copied()).collect::<Option<Vec<_>>>() else {
+                return Ok(None);
+            };
+            if next.iter().any(|t| *t != next[0]) {
+                break;
+            }
+            depth += 1;
+        }
+        let path = &conts[alive[0]];
+        if depth > evaluated {
+            owned = Some(extend(&path[evaluated..depth])?);
+            evaluated = depth;
+        }
+        let logits = owned.as_deref().unwrap_or(first);
+        let mut tokens: Vec<usize> = alive.iter().map(|&i| conts[i][depth]).collect();
+        tokens.sort_unstable();
+        tokens.dedup();
+        let Some((b, lps, m)) = rank(logits, &tokens) else { return Ok(None) };
+        for &i in &alive {
+            if let Ok(k) = tokens.binary_search(&conts[i][depth]) {
+                logprobs[i] += lps[k];
+            }
+        }
+        margin = margin.min(m);
+        alive.retain(|&i| conts[i][depth] == tokens[b]);
+        depth += 1;
+    }
+    Ok(alive.first().map(|&best| Walked { best, logprobs, margin }))
+}
+
 /// What the worker asks an engine (a trait so the worker's queueing and
 /// fallback logic can be unit-tested without a model).
 pub trait Engine {
@@ -153,7 +229,8 @@ pub trait Engine {
     /// Ranks the candidate continuations of `prefill` by the model's
     /// probability of their first token, after one evaluation of the prompt.
     /// `Ok(None)` when their first tokens do not tell them apart (the caller
-    /// generates instead).
+    /// generates instead) — unless the engine walks shared tokens
+    /// ([`EngineConfig::walk`]): then it follows them ([`walk`]).
     fn score(
         &mut self,
         prefix: &str,
@@ -626,6 +703,14 @@ pub struct ScoringTokens {
     pub firsts: Vec<usize>,
 }
 
+/// The prompt's tokens as [`ScoringTokens`] has them, and each candidate
+/// continuation's whole token ids after them.
+struct CandidateTokens {
+    rendered_prefix: String,
+    tail: Vec<LlamaToken>,
+    conts: Vec<Vec<usize>>,
+}
+
 impl LlamaEngine {
     /// The tokens `score` evaluates for this request, and the first token of
     /// each continuation — `None` when the joint tokenisation does not keep
@@ -638,22 +723,40 @@ impl LlamaEngine {
         prefill: &str,
         continuations: &[String],
     ) -> Option<ScoringTokens> {
-        let (rp, rt) = self.render(prefix, tail);
-        let head = format!("{rt}{prefill}");
-        let tail_tokens = self.tokenize(&head, false);
-        let mut firsts: Vec<usize> = Vec::with_capacity(continuations.len());
-        for c in continuations {
-            let toks = self.tokenize(&format!("{head}{c}"), false);
-            if toks.len() <= tail_tokens.len() || toks[..tail_tokens.len()] != tail_tokens[..] {
-                return None;
-            }
-            let id = usize::try_from(toks[tail_tokens.len()].0).ok()?;
+        let c = self.candidate_tokens(prefix, tail, prefill, continuations)?;
+        let mut firsts: Vec<usize> = Vec::with_capacity(c.conts.len());
+        for t in &c.conts {
+            let id = *t.first()?;
             if firsts.contains(&id) {
                 return None;
             }
             firsts.push(id);
         }
-        Some(ScoringTokens { rendered_prefix: rp, tail: tail_tokens, firsts })
+        Some(ScoringTokens { rendered_prefix: c.rendered_prefix, tail: c.tail, firsts })
+    }
+
+    /// The prompt's tokens and each continuation's, tokenised jointly with
+    /// the prompt — `None` when that changes the prompt's tokens or leaves a
+    /// continuation without any.
+    fn candidate_tokens(
+        &self,
+        prefix: &str,
+        tail: &str,
+        prefill: &str,
+        continuations: &[String],
+    ) -> Option<CandidateTokens> {
+        let (rp, rt) = self.render(prefix, tail);
+        let head = format!("{rt}{prefill}");
+        let tail_tokens = self.tokenize(&head, false);
+        let mut conts: Vec<Vec<usize>> = Vec::with_capacity(continuations.len());
+        for c in continuations {
+            let toks = self.tokenize(&format!("{head}{c}"), false);
+            if toks.len() <= tail_tokens.len() || toks[..tail_tokens.len()] != tail_tokens[..] {
+                return None;
+            }
+            conts.push(toks[tail_tokens.len()..].iter().map(|t| usize::try_from(t.0).ok()).collect::<Option<_>>()?);
+        }
+        Some(CandidateTokens { rendered_prefix: rp, tail: tail_tokens, conts })
     }
 
     /// The whole prompt of `s` as one token sequence: the rendered prefix's
@@ -746,22 +849,44 @@ impl Engine for LlamaEngine {
     ) -> Result<Option<Scored>, EngineError> {
         let started = Instant::now();
         self.use_lora(self.adapt)?;
-        let Some(ScoringTokens { rendered_prefix: rp, tail: tail_tokens, firsts }) =
-            self.scoring_tokens(prefix, tail, prefill, continuations)
+        let Some(CandidateTokens { rendered_prefix: rp, tail: tail_tokens, conts }) =
+            self.candidate_tokens(prefix, tail, prefill, continuations)
         else {
             return Ok(None);
         };
+        let mut firsts: Vec<usize> = conts.iter().filter_map(|c| c.first().copied()).collect();
+        firsts.sort_unstable();
+        firsts.dedup();
+        if !self.cfg.walk && firsts.len() < conts.len() {
+            return Ok(None);
+        }
         let (n_prefix, reused, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
         // A batch is not interrupted: a ranking that finished after the deadline
         // is too late to be the model's answer (the rules' is used instead).
         Self::check(deadline, started)?;
-        let logits = self.ctx.get_logits_ith(-1);
-        let (best, logprobs, margin) = rank(logits, &firsts).ok_or_else(|| llama("no finite logits"))?;
+        let end = n_prefix + tail_tokens.len();
+        let first = self.ctx.get_logits_ith(-1).to_vec();
+        let mut pos = end;
+        let walked = walk(&conts, &first, |toks| {
+            Self::check(deadline, started)?;
+            let toks: Vec<LlamaToken> =
+                toks.iter().map(|&t| i32::try_from(t).map(LlamaToken)).collect::<Result<_, _>>().map_err(llama)?;
+            self.decode(&toks, pos, true, None)?;
+            pos += toks.len();
+            Ok(self.ctx.get_logits_ith(-1).to_vec())
+        });
+        // The walked tokens are not the prompt's: the kept state ends with the tail.
+        if pos > end {
+            self.ctx.kv_cache_seq_rm(0, Some(end as u32), None).map_err(llama)?;
+        }
+        // Candidates no token tells apart: the caller generates.
+        let Some(Walked { best, logprobs, margin }) = walked? else { return Ok(None) };
+        Self::check(deadline, started)?;
         Ok(Some(Scored {
             best,
             logprobs,
             margin,
-            prompt_tokens: n_prefix + tail_tokens.len(),
+            prompt_tokens: end,
             cached_tokens: (if cached { n_prefix } else { 0 }) + reused,
             elapsed: started.elapsed(),
         }))
@@ -821,7 +946,15 @@ mod tests {
         let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/SmolLM2-135M-Instruct.Q4_1.gguf");
         assert!(model.is_file(), "{} missing: make model", model.display());
         let prefix_cache = prefix_cache.map(Path::to_path_buf);
-        let cfg = EngineConfig { threads: 2, context: 2048, max_tokens: 48, lora: None, prefix_cache, prefix_cache_mb };
+        let cfg = EngineConfig {
+            threads: 2,
+            context: 2048,
+            max_tokens: 48,
+            lora: None,
+            prefix_cache,
+            prefix_cache_mb,
+            walk: true,
+        };
         LlamaEngine::load(&model, hybridnav_advice::SYSTEM_PROMPT, cfg).unwrap()
     }
 
@@ -1032,6 +1165,115 @@ mod tests {
         for (x, y) in b.logprobs.iter().zip(&fresh.logprobs) {
             assert!((x - y).abs() < 0.3, "{:?} vs {:?}", b.logprobs, fresh.logprobs);
         }
+    }
+
+    /// Logits that rank `order` (token ids) first to last, over a vocabulary of 8.
+    fn logits(order: &[usize]) -> Vec<f32> {
+        let mut l = vec![-10.0f32; 8];
+        for (k, t) in order.iter().enumerate() {
+            l[*t] = -(k as f32);
+        }
+        l
+    }
+
+    /// The walk follows the likeliest token among those the remaining
+    /// candidates continue with, evaluates a shared run of tokens in one
+    /// batch (with the token chosen before it), keeps the closest call as the
+    /// margin, and gives up where no token can decide.
+    #[test]
+    fn the_walk_follows_the_likeliest_candidate_token_and_batches_the_shared_ones() {
+        // 1 = "left", 2 = "right", 3 = '"]}', 4 = '","', 5 = "forward".
+        let conts = vec![vec![1, 3], vec![1, 4, 1, 4, 5, 3], vec![1, 4, 5, 4, 5, 3], vec![2, 3]];
+        let mut asked: Vec<Vec<usize>> = Vec::new();
+        // After "left": '","' before '"]}' by 0.5; after 'left","': "forward" by 2.
+        let w = walk(&conts, &logits(&[1, 2]), |toks: &[usize]| {
+            asked.push(toks.to_vec());
+            Ok::<_, ()>(match toks {
+                [1] => vec![-10.0, -10.0, -10.0, -1.5, -1.0, -10.0, -10.0, -10.0],
+                [4] => logits(&[5, 1]),
+                other => panic!("asked for {other:?}"),
+            })
+        })
+        .unwrap()
+        .unwrap();
+        assert_eq!(w.best, 2, "left, then the comma, then forward: {w:?}");
+        assert_eq!(asked, vec![vec![1], vec![4]]);
+        assert!((w.margin - 0.5).abs() < 1e-5, "the closest call was the comma's: {w:?}");
+        assert!(w.logprobs[3] < w.logprobs[0] && w.logprobs[0] < w.logprobs[2], "{:?}", w.logprobs);
+
+        // Distinct first tokens: one ranking, nothing else evaluated.
+        let w = walk(&[vec![1, 3], vec![2, 3], vec![5, 3]], &logits(&[2, 5, 1]), |_: &[usize]| {
+            Err::<Vec<f32>, _>("evaluated")
+        })
+        .unwrap()
+        .unwrap();
+        assert_eq!((w.best, w.margin), (1, 1.0));
+
+        // Shared tokens before the first branch are evaluated together.
+        let mut asked = Vec::new();
+        let w = walk(&[vec![4, 4, 1], vec![4, 4, 2]], &logits(&[1]), |toks: &[usize]| {
+            asked.push(toks.to_vec());
+            Ok::<_, ()>(logits(&[2, 1]))
+        })
+        .unwrap()
+        .unwrap();
+        assert_eq!((w.best, asked), (1, vec![vec![4, 4]]));
+
+        // One candidate ends where another goes on, or two are the same: no choice.
+        let none = |c: &[Vec<usize>]| walk(c, &logits(&[1]), |_: &[usize]| Ok::<_, ()>(logits(&[3]))).unwrap();
+        assert_eq!(none(&[vec![1], vec![1, 3]]), None);
+        assert_eq!(none(&[vec![1, 3], vec![1, 3]]), None);
+    }
+
+    /// With the real model, a deadlock's candidates (which share first
+    /// tokens, so scoring them by their first token is impossible) are
+    /// ranked by walking: the engine answers where it would otherwise leave
+    /// the choice to generation, its choice is the greedy one — at every
+    /// point where it parted from another candidate, its token is at least as
+    /// likely as the other's under a fresh evaluation of the whole prompt and
+    /// path — and the walked tokens do not stay in the kept state (the same
+    /// request again gives the same answer).
+    #[test]
+    fn the_real_engine_walks_a_deadlocks_candidates_to_the_greedy_choice() {
+        use hybridnav_protocol::{Policy, Situation};
+        let _one = one_at_a_time();
+        let t = hybridnav_advice::samples::all(Policy::QLearning)
+            .into_iter()
+            .find(|t| t.situation() == Situation::DeadlockResolution)
+            .unwrap();
+        let p = hybridnav_advice::prompt(&t, &[]);
+        let prefill = hybridnav_advice::grammar(&t, None).prefill;
+        let (_, conts) = crate::worker::scoring_candidates(&t, &prefill).unwrap();
+        let far = Instant::now() + Duration::from_secs(60);
+        let mut e = real_engine();
+        assert!(e.scoring_tokens(&p.prefix, &p.tail, &prefill, &conts).is_none(), "first tokens are shared");
+        e.cfg.walk = false;
+        assert_eq!(e.score(&p.prefix, &p.tail, &prefill, &conts, far).unwrap(), None, "without the walk");
+        e.cfg.walk = true;
+        let a = e.score(&p.prefix, &p.tail, &prefill, &conts, far).unwrap().expect("walked");
+        // Asked again, the engine re-evaluates the tail's last token only (the
+        // numbers move within the rounding of another batch split); a third
+        // time, from the same kept state, the same bits.
+        let b = e.score(&p.prefix, &p.tail, &prefill, &conts, far).unwrap().expect("walked");
+        let again = e.score(&p.prefix, &p.tail, &prefill, &conts, far).unwrap().expect("walked");
+        assert_eq!(a.best, b.best, "{a:?} vs {b:?}");
+        assert_eq!((b.best, &b.logprobs), (again.best, &again.logprobs), "the walk left the kept state as it was");
+        assert!(a.margin.is_finite() && a.margin >= 0.0, "{a:?}");
+
+        let c = e.candidate_tokens(&p.prefix, &p.tail, &prefill, &conts).unwrap();
+        let mut prompt = e.tokenize(&c.rendered_prefix, true);
+        prompt.extend_from_slice(&c.tail);
+        let chosen = &c.conts[a.best];
+        let mut parted = 0;
+        for (k, other) in c.conts.iter().enumerate().filter(|(k, _)| *k != a.best) {
+            let d = chosen.iter().zip(other).take_while(|(x, y)| x == y).count();
+            let mut toks = prompt.clone();
+            toks.extend(chosen[..d].iter().map(|&t| LlamaToken(t as i32)));
+            let l = e.logits_after(&toks).unwrap();
+            assert!(l[chosen[d]] >= l[other[d]] - 0.3, "{} over {} at token {d}", conts[a.best], conts[k]);
+            parted = parted.max(d);
+        }
+        assert!(parted > 0, "some candidate shares the chosen one's first token");
     }
 
     #[test]

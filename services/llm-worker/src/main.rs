@@ -22,7 +22,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use hybridnav_advice::{SYSTEM_PROMPT, prefixes, samples};
 use hybridnav_bus::{Bus, BusAdvice, FallbackReason, PromptHeader, PromptRequest, Publisher, topic};
-use hybridnav_config::{Config, LlmConfig};
+use hybridnav_config::{Choice, Config, LlmConfig};
 use hybridnav_protocol::{Policy, Situation};
 use hybridnav_service::{Health, Shutdown, init_logging, load_config, rss_kb, state};
 use iceoryx2::prelude::CallbackProgression;
@@ -175,6 +175,7 @@ fn engine_config(cfg: &LlmConfig) -> EngineConfig {
         lora: (!cfg.lora.is_empty()).then(|| (PathBuf::from(&cfg.lora), cfg.lora_scale)),
         prefix_cache: (!cfg.prefix_cache.is_empty()).then(|| PathBuf::from(&cfg.prefix_cache)),
         prefix_cache_mb: cfg.prefix_cache_mb,
+        walk: cfg.choice == Choice::Walk,
     }
 }
 

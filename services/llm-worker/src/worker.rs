@@ -229,7 +229,7 @@ pub fn decide(
     }
     let source = if round == 0 { AdviceSource::Llm } else { AdviceSource::Correction };
     // Corrections generate: their grammar excludes the answer that failed.
-    if cfg.choice == Choice::Score
+    if matches!(cfg.choice, Choice::Score | Choice::Walk)
         && round == 0
         && let Some(d) = score_choice(engine, req, &t, deadline, cfg, advice_id)
     {
@@ -445,6 +445,22 @@ mod tests {
         let d = decide(Some(&mut e), &req, &c, 3).unwrap();
         assert_eq!((d.advice.actions.as_slice(), d.margin), (&[Action::Stop][..], None));
         assert_eq!(e.calls, 2, "score, then answer");
+        // `walk` scores too (the engine decides how); `generate` does not.
+        c.min_margin.clear();
+        c.choice = Choice::Walk;
+        let mut e =
+            Scripted { reply: Err("unused"), calls: 0, scores: Some(vec![-3.0, -0.5, -2.0]), adapted: Vec::new() };
+        let d = decide(Some(&mut e), &req, &c, 4).unwrap();
+        assert_eq!((d.advice.actions.as_slice(), d.reason), (&[Action::Right][..], FallbackReason::None));
+        c.choice = Choice::Generate;
+        let mut e = Scripted {
+            reply: Ok(r#"{"action":"stop"}"#.into()),
+            calls: 0,
+            scores: Some(vec![-3.0, -0.5, -2.0]),
+            adapted: Vec::new(),
+        };
+        let d = decide(Some(&mut e), &req, &c, 5).unwrap();
+        assert_eq!((d.advice.actions.as_slice(), d.margin, e.calls), (&[Action::Stop][..], None, 1));
     }
 
     #[test]

@@ -178,8 +178,11 @@ pub struct LlmConfig {
     /// How the model answers: `score` ranks the candidate answers by the
     /// model's own probabilities at the end of the prompt (one evaluation, no
     /// generation) where the candidates' first tokens tell them apart, and
-    /// generates under the grammar elsewhere; `generate` always generates.
-    /// Default `score`.
+    /// generates under the grammar elsewhere; `walk` ranks them the same way
+    /// and, where they share first tokens, follows the likeliest next token
+    /// among theirs until one candidate is left (greedy generation restricted
+    /// to the candidates, evaluating only the chosen path; llm-worker's
+    /// `engine::walk`); `generate` always generates. Default `score`.
     pub choice: Choice,
     /// Per situation (snake_case name): the model's answer is used only when
     /// its log-probability margin over the next candidate is at least this;
@@ -231,6 +234,8 @@ pub enum Choice {
     /// Rank the candidates by the model's log-probabilities.
     #[default]
     Score,
+    /// Rank them, walking the tokens they share.
+    Walk,
     /// Generate under the grammar.
     Generate,
 }
