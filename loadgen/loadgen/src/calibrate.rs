@@ -11,7 +11,11 @@
 //!   thresholds that keep at least `min_kept` decisions; if no threshold gains
 //!   anything, θ = [`MARGIN_NEVER`] (the rules always answer);
 //! * generated answers (no margin): all or nothing — θ = 0 when they gained
-//!   in total, else [`MARGIN_NEVER`].
+//!   in total, else [`MARGIN_NEVER`];
+//! * fewer than `min_kept` labelled decisions (none included: every situation
+//!   the cell may ask in gets a row): no threshold — too little to judge
+//!   either way, so the configured `llm.min_margin` (the prior; without one,
+//!   the model answers) stays.
 //!
 //! The thresholds become `llm.min_margin` for the measured runs of the same
 //! cell; the table of how often the model overrode the rules and how often
@@ -19,6 +23,7 @@
 
 use crate::decisions::DecisionRecord;
 use hybridnav_config::MARGIN_NEVER;
+use hybridnav_protocol::Situation;
 use serde::Serialize;
 use std::collections::BTreeMap;
 
@@ -35,17 +40,20 @@ pub struct Calibration {
     pub overrides_helped: usize,
     /// Mean gain of the model over the rules, all decisions.
     pub mean_gain: f32,
-    /// The chosen threshold (`MARGIN_NEVER`: the rules always).
-    pub threshold: f32,
+    /// The chosen threshold (`MARGIN_NEVER`: the rules always); `None` with
+    /// too few labelled decisions (the configured value stays).
+    pub threshold: Option<f32>,
     /// Decisions the threshold keeps for the model.
     pub kept: usize,
     /// Their total gain.
     pub kept_gain: f32,
 }
 
-/// Calibrates every situation that has labelled decisions.
-pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration> {
-    let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> = BTreeMap::new();
+/// Calibrates every situation in `situations` (the ones the cell may ask
+/// in) and every other that has labelled decisions.
+pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situation]) -> Vec<Calibration> {
+    let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> =
+        situations.iter().map(|s| (s.name().to_string(), Vec::new())).collect();
     let mut overrides: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     for r in records {
         let (Some(rules), Some(model)) = (r.regrets().0, r.regrets().1) else { continue };
@@ -61,22 +69,24 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration
         .map(|(situation, mut rows)| {
             let n = rows.len();
             let total: f32 = rows.iter().map(|r| r.1).sum();
-            let (threshold, kept, kept_gain) = if rows.iter().all(|r| r.0.is_some()) {
+            let (threshold, kept, kept_gain) = if n < min_kept {
+                (None, 0, 0.0)
+            } else if rows.iter().all(|r| r.0.is_some()) {
                 rows.sort_by(|a, b| b.0.unwrap_or(0.0).total_cmp(&a.0.unwrap_or(0.0)));
-                let mut best = (MARGIN_NEVER, 0usize, 0.0f32);
+                let mut best = (Some(MARGIN_NEVER), 0usize, 0.0f32);
                 let mut acc = 0.0f32;
                 for (i, (m, g)) in rows.iter().enumerate() {
                     acc += g;
                     let next_differs = rows.get(i + 1).is_none_or(|nx| nx.0 != *m);
                     if i + 1 >= min_kept && next_differs && acc > best.2 {
-                        best = (m.unwrap_or(0.0), i + 1, acc);
+                        best = (Some(m.unwrap_or(0.0)), i + 1, acc);
                     }
                 }
                 best
             } else if total > 0.0 {
-                (0.0, n, total)
+                (Some(0.0), n, total)
             } else {
-                (MARGIN_NEVER, 0, 0.0)
+                (Some(MARGIN_NEVER), 0, 0.0)
             };
             let (o, h) = overrides.get(&situation).copied().unwrap_or((0, 0));
             Calibration {
@@ -91,6 +101,26 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize) -> Vec<Calibration
             }
         })
         .collect()
+}
+
+/// Puts the calibrated thresholds into a config's `llm.min_margin`; a
+/// situation with too few labels keeps the value there (or its absence).
+pub fn apply(cal: &[Calibration], min_margin: &mut BTreeMap<String, f32>) {
+    for c in cal {
+        if let Some(th) = c.threshold {
+            min_margin.insert(c.situation.clone(), th);
+        }
+    }
+}
+
+/// A calibrated threshold in the results' words: "never" (the rules always),
+/// the margin, or "too few labels" (the configured `llm.min_margin` stays).
+pub fn threshold_words(threshold: Option<f32>) -> String {
+    match threshold {
+        None => "too few labels".to_string(),
+        Some(t) if t >= hybridnav_config::MARGIN_NEVER => "never".to_string(),
+        Some(t) => format!("{t:.2}"),
+    }
 }
 
 #[cfg(test)]
@@ -140,14 +170,42 @@ mod tests {
             rec(Some(0.5), 0.0, -4.0),
             rec(Some(0.2), 1.0, 1.0),
         ];
-        let c = &calibrate(&rs, 1)[0];
-        assert_eq!((c.threshold, c.kept, c.overrides, c.overrides_helped), (2.5, 2, 3, 2));
+        let c = &calibrate(&rs, 1, &[])[0];
+        assert_eq!((c.threshold, c.kept, c.overrides, c.overrides_helped), (Some(2.5), 2, 3, 2));
         assert!((c.kept_gain - 3.0).abs() < 1e-6);
         // Overrides that never helped: the rules always answer.
         let rs = vec![rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
-        assert_eq!(calibrate(&rs, 1)[0].threshold, MARGIN_NEVER);
+        assert_eq!(calibrate(&rs, 1, &[])[0].threshold, Some(MARGIN_NEVER));
         // Generated answers (no margin): all or nothing by their total gain.
-        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.5, 0.0)], 1)[0].threshold, 0.0);
-        assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1)[0].threshold, MARGIN_NEVER);
+        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.5, 0.0)], 1, &[])[0].threshold, Some(0.0));
+        assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1, &[])[0].threshold, Some(MARGIN_NEVER));
+    }
+
+    /// Too few labels decide nothing, either way: a situation with fewer than
+    /// `min_kept` labelled decisions (gains or losses) gets no threshold, and
+    /// one the cell may ask in but never labelled gets a row that says so.
+    #[test]
+    fn too_few_labels_leave_the_configured_margin() {
+        let gained = [rec(None, 0.0, 1.0), rec(None, 0.0, 2.0)];
+        let lost = [rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
+        assert_eq!(calibrate(&gained, 2, &[])[0].threshold, Some(0.0));
+        assert_eq!(calibrate(&lost, 2, &[])[0].threshold, Some(MARGIN_NEVER));
+        assert_eq!(calibrate(&gained, 3, &[])[0].threshold, None);
+        assert_eq!(calibrate(&lost, 3, &[])[0].threshold, None);
+        let cal = calibrate(&gained, 2, &[Situation::DeadlockResolution, Situation::HighRiskAvoidance]);
+        let rows: Vec<(&str, usize, Option<f32>)> =
+            cal.iter().map(|c| (c.situation.as_str(), c.decisions, c.threshold)).collect();
+        assert_eq!(rows, [("deadlock_resolution", 0, None), ("high_risk_avoidance", 2, Some(0.0))]);
+        // Applied to a config: the calibrated one replaced, the other as configured.
+        let mut m =
+            BTreeMap::from([("deadlock_resolution".to_string(), 0.5), ("high_risk_avoidance".to_string(), 9.0)]);
+        apply(&cal, &mut m);
+        assert_eq!(
+            m,
+            BTreeMap::from([("deadlock_resolution".to_string(), 0.5), ("high_risk_avoidance".to_string(), 0.0)])
+        );
+        let mut empty = BTreeMap::new();
+        apply(&cal, &mut empty);
+        assert_eq!(empty.keys().collect::<Vec<_>>(), ["high_risk_avoidance"], "no prior: the model answers");
     }
 }

@@ -584,10 +584,8 @@ impl Plan {
                     &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
                     &decisions,
                 )?;
-                let cal = calibrate(&decisions, 5);
-                for c in &cal {
-                    v.service.llm.min_margin.insert(c.situation.to_string(), c.threshold);
-                }
+                let cal = calibrate(&decisions, MIN_KEPT, &self.a.enabled_situations());
+                crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
                 self.calibrations.insert(cell.clone(), cal);
             }
         }
@@ -736,8 +734,8 @@ impl Plan {
             let mut k = 0usize;
             // The model as calibrated for the static Q+LLM cell, when it ran.
             let mut service = self.svc.clone();
-            for c in self.calibrations.get("q-llm/static").into_iter().flatten() {
-                service.llm.min_margin.insert(c.situation.to_string(), c.threshold);
+            if let Some(cal) = self.calibrations.get("q-llm/static") {
+                crate::calibrate::apply(cal, &mut service.llm.min_margin);
             }
             while eps.len() < self.a.curve_episodes {
                 let map = &self.a.maps[k % self.a.maps.len()];
@@ -913,6 +911,9 @@ fn markdown(
     md
 }
 
+/// The fewest labelled decisions a situation's calibration decides on.
+const MIN_KEPT: usize = 5;
+
 /// The run's setup: maps, scale, training, seed, and the situations when
 /// `--situations` restricted them.
 fn setup_md(a: &ExperimentArgs) -> String {
@@ -1086,11 +1087,7 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
     for (cell, rows) in cal {
         for c in rows {
-            let th = if c.threshold >= hybridnav_config::MARGIN_NEVER {
-                "never".to_string()
-            } else {
-                format!("{:.2}", c.threshold)
-            };
+            let th = crate::calibrate::threshold_words(c.threshold);
             let _ = writeln!(
                 md,
                 "| {cell} | {} | {} | {} | {} | {:+.2} | {th} | {} | {:+.2} |",
@@ -1098,6 +1095,11 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
             );
         }
     }
+    let _ = writeln!(
+        md,
+        "\n\"too few labels\": fewer than {MIN_KEPT} labelled decisions, so the configured `llm.min_margin` \
+         stays (without one, the model answers)."
+    );
     md
 }
 

@@ -103,12 +103,8 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
         println!(
             "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
         );
-        for c in calibrate::calibrate(&records, 5) {
-            let th = if c.threshold >= hybridnav_config::MARGIN_NEVER {
-                "never".into()
-            } else {
-                format!("{:.2}", c.threshold)
-            };
+        for c in calibrate::calibrate(&records, 5, &[]) {
+            let th = calibrate::threshold_words(c.threshold);
             println!(
                 "| {} | {} | {} | {} | {:+.2} | {th} | {} |",
                 c.situation, c.decisions, c.overrides, c.overrides_helped, c.mean_gain, c.kept

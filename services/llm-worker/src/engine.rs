@@ -860,7 +860,9 @@ impl Engine for LlamaEngine {
         if !self.cfg.walk && firsts.len() < conts.len() {
             return Ok(None);
         }
-        let (n_prefix, reused, cached) = self.evaluate(&rp, &tail_tokens, 1, false, deadline, started)?;
+        // Room for the longest continuation the walk may evaluate.
+        let reserve = conts.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        let (n_prefix, reused, cached) = self.evaluate(&rp, &tail_tokens, reserve, false, deadline, started)?;
         // A batch is not interrupted: a ranking that finished after the deadline
         // is too late to be the model's answer (the rules' is used instead).
         Self::check(deadline, started)?;

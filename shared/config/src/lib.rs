@@ -187,8 +187,9 @@ pub struct LlmConfig {
     /// Per situation (snake_case name): the model's answer is used only when
     /// its log-probability margin over the next candidate is at least this;
     /// otherwise the rules' answer is (source `fallback`, reason `margin`).
-    /// Calibrated on training maps (docs/experiment.md). Default: empty (the
-    /// model's answer is always used).
+    /// Calibrated on training maps (docs/experiment.md; a situation with
+    /// fewer than five labelled decisions keeps the value given here).
+    /// Default: empty (the model's answer is always used).
     pub min_margin: std::collections::BTreeMap<String, f32>,
     /// A LoRA adapter (GGUF, `make lora`: docs/lora.md) applied to the model
     /// at `lora_scale`. Default empty: none.
