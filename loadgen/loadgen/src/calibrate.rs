@@ -49,6 +49,10 @@ pub struct Calibration {
     pub kept_gain: f32,
 }
 
+/// The fewest labelled decisions a situation's calibration decides on (the
+/// `min_kept` of `loadgen experiment` and `loadgen oracle --calibrate`).
+pub const MIN_KEPT: usize = 5;
+
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions.
 pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situation]) -> Vec<Calibration> {

@@ -584,7 +584,7 @@ impl Plan {
                     &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
                     &decisions,
                 )?;
-                let cal = calibrate(&decisions, MIN_KEPT, &self.a.enabled_situations());
+                let cal = calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations());
                 crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
                 self.calibrations.insert(cell.clone(), cal);
             }
@@ -911,9 +911,6 @@ fn markdown(
     md
 }
 
-/// The fewest labelled decisions a situation's calibration decides on.
-const MIN_KEPT: usize = 5;
-
 /// The run's setup: maps, scale, training, seed, and the situations when
 /// `--situations` restricted them.
 fn setup_md(a: &ExperimentArgs) -> String {
@@ -1097,8 +1094,9 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
     }
     let _ = writeln!(
         md,
-        "\n\"too few labels\": fewer than {MIN_KEPT} labelled decisions, so the configured `llm.min_margin` \
-         stays (without one, the model answers)."
+        "\n\"too few labels\": fewer than {} labelled decisions, so the configured `llm.min_margin` \
+         stays (without one, the model answers).",
+        crate::calibrate::MIN_KEPT
     );
     md
 }

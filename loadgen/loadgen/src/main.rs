@@ -103,7 +103,7 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
         println!(
             "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
         );
-        for c in calibrate::calibrate(&records, 5, &[]) {
+        for c in calibrate::calibrate(&records, calibrate::MIN_KEPT, &[]) {
             let th = calibrate::threshold_words(c.threshold);
             println!(
                 "| {} | {} | {} | {} | {:+.2} | {th} | {} |",
