@@ -556,76 +556,116 @@ impl Plan {
         Ok(Some(copy))
     }
 
+    /// One cell: its store filled (and calibrated) on the training maps when
+    /// the model advises it, then its measured episodes on every map.
     fn run_variant(&mut self, v: &Variant, scenario: ScenarioArg, trained: &Option<PathBuf>) -> anyhow::Result<()> {
         let cell = format!("{}/{scenario:?}", v.name).to_lowercase();
         let work = self.a.out.join("services").join(cell.replace('/', "-"));
         let _ = std::fs::remove_dir_all(&work);
         let mut v = v.clone();
         if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
-            self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
-            let label = v.calibrate || v.oracle_examples;
-            let (decisions, reports) =
-                self.training_runs(&v, scenario, trained, &work, v.store_episodes, 2000, label)?;
-            let c = aggregate(&[], &reports.iter().collect::<Vec<_>>());
-            if c.final_latency_us.0 > 0 {
-                self.fill_latency_ms.insert(cell.clone(), c.final_latency_us.0 / 1000);
-            }
-            write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
-            if v.oracle_examples {
-                let n = import_oracle_examples(&work, &decisions)?;
-                self.say(format!("{cell}: {n} oracle-labelled examples into its store"));
-            }
+            self.fill_store(&v, scenario, trained, &work, &cell)?;
             if v.calibrate && self.a.calibration_episodes > 0 {
-                // Calibrated on the model as it will be measured: with the filled store.
-                let n = self.a.calibration_episodes;
-                self.say(format!("{cell}: calibrating, {n} episodes per training map"));
-                let (decisions, _) = self.training_runs(&v, scenario, trained, &work, n, 2500, true)?;
-                write_jsonl(
-                    &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
-                    &decisions,
-                )?;
-                let cal = calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations());
-                crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
-                self.calibrations.insert(cell.clone(), cal);
+                self.calibrate_cell(&mut v, scenario, trained, &work, &cell)?;
             }
         }
         for map in self.a.maps.clone() {
-            let m = stem(&map);
-            self.say(format!("{cell}: {m}, {} episodes", v.episodes));
-            let q_table = self.table_copy(trained, &v, &m)?;
-            let run: SimRun = sim::run(&SimOptions {
-                method: v.method,
-                episodes: v.episodes,
-                q_table,
-                service_config: v.service.clone(),
-                controller: v.controller,
-                oracle: (self.a.oracle && v.method.llm()).then(Default::default),
-                progress: true,
-                ..self.base_with(
-                    &map,
-                    scenario,
-                    work.clone(),
-                    v.dqn_blob.clone().or_else(|| self.a.dqn_blob.clone()),
-                )?
-            })?;
-            if self.a.maps.first() == Some(&map) {
-                let (start, goal) = start_goal(&map, None, None)?;
-                let p = self
-                    .a
-                    .out
-                    .join(format!("trajectories-{}-{scenario:?}.svg", v.name.replace('/', "-")).to_lowercase());
-                let title = format!("{} on {m}, {scenario:?}", v.name);
-                plot::trajectories(&p, &run.grid, start, goal, &run.traces, &title)?;
-            }
-            if !run.decisions.is_empty() {
-                let p = self.a.out.join(format!("decisions/{}-{m}.jsonl", cell.replace('/', "-")));
-                write_jsonl(&p, &run.decisions)?;
-            }
-            for (index, e) in run.report.per_episode.iter().enumerate() {
-                self.rows.push(Row { cell: v.name.clone(), scenario, map: m.clone(), index, episode: e.clone() });
-            }
-            self.reports.entry(cell.clone()).or_default().push(run.report);
+            self.measure(&v, scenario, trained, &work, &cell, &map)?;
         }
+        Ok(())
+    }
+
+    /// Fills the cell's store from advised episodes on the training maps
+    /// (oracle-labelled examples too, when the cell imports them), and keeps
+    /// their decisions and the model's answer latency.
+    fn fill_store(
+        &mut self,
+        v: &Variant,
+        scenario: ScenarioArg,
+        trained: &Option<PathBuf>,
+        work: &Path,
+        cell: &str,
+    ) -> anyhow::Result<()> {
+        self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
+        let label = v.calibrate || v.oracle_examples;
+        let (decisions, reports) = self.training_runs(v, scenario, trained, work, v.store_episodes, 2000, label)?;
+        let c = aggregate(&[], &reports.iter().collect::<Vec<_>>());
+        if c.final_latency_us.0 > 0 {
+            self.fill_latency_ms.insert(cell.to_string(), c.final_latency_us.0 / 1000);
+        }
+        write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
+        if v.oracle_examples {
+            let n = import_oracle_examples(work, &decisions)?;
+            self.say(format!("{cell}: {n} oracle-labelled examples into its store"));
+        }
+        Ok(())
+    }
+
+    /// Calibrates the cell's margins on oracle-labelled episodes on the
+    /// training maps — the model as it will be measured, with the filled
+    /// store — and puts them into its service config.
+    fn calibrate_cell(
+        &mut self,
+        v: &mut Variant,
+        scenario: ScenarioArg,
+        trained: &Option<PathBuf>,
+        work: &Path,
+        cell: &str,
+    ) -> anyhow::Result<()> {
+        let n = self.a.calibration_episodes;
+        self.say(format!("{cell}: calibrating, {n} episodes per training map"));
+        let (decisions, _) = self.training_runs(v, scenario, trained, work, n, 2500, true)?;
+        write_jsonl(&self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))), &decisions)?;
+        let cal = calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations());
+        crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
+        self.calibrations.insert(cell.to_string(), cal);
+        Ok(())
+    }
+
+    /// The cell's measured episodes on one map: their rows, report and
+    /// decisions, and the trajectories plot for the first map.
+    fn measure(
+        &mut self,
+        v: &Variant,
+        scenario: ScenarioArg,
+        trained: &Option<PathBuf>,
+        work: &Path,
+        cell: &str,
+        map: &Path,
+    ) -> anyhow::Result<()> {
+        let m = stem(map);
+        self.say(format!("{cell}: {m}, {} episodes", v.episodes));
+        let q_table = self.table_copy(trained, v, &m)?;
+        let run: SimRun = sim::run(&SimOptions {
+            method: v.method,
+            episodes: v.episodes,
+            q_table,
+            service_config: v.service.clone(),
+            controller: v.controller,
+            oracle: (self.a.oracle && v.method.llm()).then(Default::default),
+            progress: true,
+            ..self.base_with(
+                map,
+                scenario,
+                work.to_path_buf(),
+                v.dqn_blob.clone().or_else(|| self.a.dqn_blob.clone()),
+            )?
+        })?;
+        if self.a.maps.first().map(PathBuf::as_path) == Some(map) {
+            let (start, goal) = start_goal(map, None, None)?;
+            let p =
+                self.a.out.join(format!("trajectories-{}-{scenario:?}.svg", v.name.replace('/', "-")).to_lowercase());
+            let title = format!("{} on {m}, {scenario:?}", v.name);
+            plot::trajectories(&p, &run.grid, start, goal, &run.traces, &title)?;
+        }
+        if !run.decisions.is_empty() {
+            let p = self.a.out.join(format!("decisions/{}-{m}.jsonl", cell.replace('/', "-")));
+            write_jsonl(&p, &run.decisions)?;
+        }
+        for (index, e) in run.report.per_episode.iter().enumerate() {
+            self.rows.push(Row { cell: v.name.clone(), scenario, map: m.clone(), index, episode: e.clone() });
+        }
+        self.reports.entry(cell.to_string()).or_default().push(run.report);
         Ok(())
     }
 
