@@ -457,6 +457,16 @@ fn stem(p: &Path) -> String {
     p.file_stem().and_then(|s| s.to_str()).unwrap_or("map").to_string()
 }
 
+/// Where one cell runs: its scenario, the trained table or network it starts
+/// from, its services' folder and its name (`method/scenario`).
+#[derive(Clone, Copy)]
+struct CellRun<'a> {
+    scenario: ScenarioArg,
+    trained: &'a Option<PathBuf>,
+    work: &'a Path,
+    cell: &'a str,
+}
+
 /// A cell to run: its name, method, service config, controller config and store filling.
 #[derive(Clone)]
 struct Variant {
@@ -562,15 +572,16 @@ impl Plan {
         let cell = format!("{}/{scenario:?}", v.name).to_lowercase();
         let work = self.a.out.join("services").join(cell.replace('/', "-"));
         let _ = std::fs::remove_dir_all(&work);
+        let at = CellRun { scenario, trained, work: &work, cell: &cell };
         let mut v = v.clone();
         if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
-            self.fill_store(&v, scenario, trained, &work, &cell)?;
+            self.fill_store(&v, &at)?;
             if v.calibrate && self.a.calibration_episodes > 0 {
-                self.calibrate_cell(&mut v, scenario, trained, &work, &cell)?;
+                self.calibrate_cell(&mut v, &at)?;
             }
         }
         for map in self.a.maps.clone() {
-            self.measure(&v, scenario, trained, &work, &cell, &map)?;
+            self.measure(&v, &at, &map)?;
         }
         Ok(())
     }
@@ -578,14 +589,8 @@ impl Plan {
     /// Fills the cell's store from advised episodes on the training maps
     /// (oracle-labelled examples too, when the cell imports them), and keeps
     /// their decisions and the model's answer latency.
-    fn fill_store(
-        &mut self,
-        v: &Variant,
-        scenario: ScenarioArg,
-        trained: &Option<PathBuf>,
-        work: &Path,
-        cell: &str,
-    ) -> anyhow::Result<()> {
+    fn fill_store(&mut self, v: &Variant, at: &CellRun<'_>) -> anyhow::Result<()> {
+        let CellRun { scenario, trained, work, cell } = *at;
         self.say(format!("{cell}: filling its store, {} episodes per training map", v.store_episodes));
         let label = v.calibrate || v.oracle_examples;
         let (decisions, reports) = self.training_runs(v, scenario, trained, work, v.store_episodes, 2000, label)?;
@@ -604,14 +609,8 @@ impl Plan {
     /// Calibrates the cell's margins on oracle-labelled episodes on the
     /// training maps — the model as it will be measured, with the filled
     /// store — and puts them into its service config.
-    fn calibrate_cell(
-        &mut self,
-        v: &mut Variant,
-        scenario: ScenarioArg,
-        trained: &Option<PathBuf>,
-        work: &Path,
-        cell: &str,
-    ) -> anyhow::Result<()> {
+    fn calibrate_cell(&mut self, v: &mut Variant, at: &CellRun<'_>) -> anyhow::Result<()> {
+        let CellRun { scenario, trained, work, cell } = *at;
         let n = self.a.calibration_episodes;
         self.say(format!("{cell}: calibrating, {n} episodes per training map"));
         let (decisions, _) = self.training_runs(v, scenario, trained, work, n, 2500, true)?;
@@ -624,15 +623,8 @@ impl Plan {
 
     /// The cell's measured episodes on one map: their rows, report and
     /// decisions, and the trajectories plot for the first map.
-    fn measure(
-        &mut self,
-        v: &Variant,
-        scenario: ScenarioArg,
-        trained: &Option<PathBuf>,
-        work: &Path,
-        cell: &str,
-        map: &Path,
-    ) -> anyhow::Result<()> {
+    fn measure(&mut self, v: &Variant, at: &CellRun<'_>, map: &Path) -> anyhow::Result<()> {
+        let CellRun { scenario, trained, work, cell } = *at;
         let m = stem(map);
         self.say(format!("{cell}: {m}, {} episodes", v.episodes));
         let q_table = self.table_copy(trained, v, &m)?;
