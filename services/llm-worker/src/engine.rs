@@ -703,6 +703,20 @@ pub struct ScoringTokens {
     pub firsts: Vec<usize>,
 }
 
+/// Each continuation's first token, in order, when they all differ (then
+/// one evaluation of the prompt ranks them); `None` otherwise.
+fn distinct_firsts(conts: &[Vec<usize>]) -> Option<Vec<usize>> {
+    let mut firsts: Vec<usize> = Vec::with_capacity(conts.len());
+    for t in conts {
+        let id = *t.first()?;
+        if firsts.contains(&id) {
+            return None;
+        }
+        firsts.push(id);
+    }
+    Some(firsts)
+}
+
 /// The prompt's tokens as [`ScoringTokens`] has them, and each candidate
 /// continuation's whole token ids after them.
 struct CandidateTokens {
@@ -724,14 +738,7 @@ impl LlamaEngine {
         continuations: &[String],
     ) -> Option<ScoringTokens> {
         let c = self.candidate_tokens(prefix, tail, prefill, continuations)?;
-        let mut firsts: Vec<usize> = Vec::with_capacity(c.conts.len());
-        for t in &c.conts {
-            let id = *t.first()?;
-            if firsts.contains(&id) {
-                return None;
-            }
-            firsts.push(id);
-        }
+        let firsts = distinct_firsts(&c.conts)?;
         Some(ScoringTokens { rendered_prefix: c.rendered_prefix, tail: c.tail, firsts })
     }
 
@@ -854,10 +861,7 @@ impl Engine for LlamaEngine {
         else {
             return Ok(None);
         };
-        let mut firsts: Vec<usize> = conts.iter().filter_map(|c| c.first().copied()).collect();
-        firsts.sort_unstable();
-        firsts.dedup();
-        if !self.cfg.walk && firsts.len() < conts.len() {
+        if !self.cfg.walk && distinct_firsts(&conts).is_none() {
             return Ok(None);
         }
         // Room for the longest continuation the walk may evaluate.
