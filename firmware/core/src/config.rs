@@ -164,12 +164,25 @@ pub struct DecisionConfig {
     pub density_change: f32,
 }
 
+/// HighRiskAvoidance's default cooldown, ms: one high-risk answer's TTL
+/// (400 ms, `hybridnav_advice::answer::HIGH_RISK_TTL_MS`) plus one 100 ms
+/// agent step. A reading still at or below `critical_mm` when the answer has
+/// run out asks again at the next agent step; a trigger inside the TTL would
+/// cut the answer being driven short. With 2 s, the robot drove back into
+/// what it had just turned from before it could ask again: on twenty
+/// generated worlds (docs/experiment.md, *Asking again when the danger
+/// remains*) 23 of Q+rules' 25 static collisions came within 2 s of the last
+/// high-risk trigger.
+pub const HIGH_RISK_COOLDOWN_MS: u32 = 500;
+
 impl Default for DecisionConfig {
     fn default() -> Self {
         let mut cooldown_ms = [0; 7];
         // The LLM is for hard cases (paper §5): these keep it to a few calls a
-        // minute even when every situation keeps firing.
-        cooldown_ms[Situation::HighRiskAvoidance.index()] = 2_000;
+        // minute even when every situation keeps firing — but high-risk
+        // avoidance, the reflex, asks again as soon as its answer has run out
+        // (see HIGH_RISK_COOLDOWN_MS).
+        cooldown_ms[Situation::HighRiskAvoidance.index()] = HIGH_RISK_COOLDOWN_MS;
         cooldown_ms[Situation::DeadlockResolution.index()] = 5_000;
         cooldown_ms[Situation::NavigationOptimization.index()] = 5_000;
         cooldown_ms[Situation::QTableEnhancement.index()] = 10_000;

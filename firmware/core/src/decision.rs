@@ -439,8 +439,9 @@ mod tests {
         let fired = d.evaluate(&obs(&t, 0, [2000, 80, 50], DECISIVE, false));
         assert_eq!(fired, Some(TriggerContext::HighRiskAvoidance { critical_mask: 0b110, threshold_mm: 80 }));
         d.fired(Situation::HighRiskAvoidance, 1, 0);
-        assert_eq!(d.evaluate(&obs(&t, 1999, [50, 2000, 2000], DECISIVE, false)), None, "cooldown");
-        assert!(d.evaluate(&obs(&t, 2000, [50, 2000, 2000], DECISIVE, false)).is_some());
+        let cd = u64::from(crate::config::HIGH_RISK_COOLDOWN_MS);
+        assert_eq!(d.evaluate(&obs(&t, cd - 1, [50, 2000, 2000], DECISIVE, false)), None, "cooldown");
+        assert!(d.evaluate(&obs(&t, cd, [50, 2000, 2000], DECISIVE, false)).is_some());
     }
 
     #[test]

@@ -157,6 +157,13 @@ struct AdjustJson {
 /// Q adjustments, ms: the firmware's `max_ttl_ms`.
 pub const PARAM_TTL_MS: u16 = 3000;
 
+/// How long a high-risk avoidance answer is driven, ms. The firmware's
+/// default high-risk cooldown
+/// ([`hybridnav_firmware::config::HIGH_RISK_COOLDOWN_MS`]) is this plus one
+/// agent step, so that a danger that remains is asked about again as soon as
+/// the answer has run out, and not before.
+pub const HIGH_RISK_TTL_MS: u16 = 400;
+
 /// The size of one `raise`/`lower` step on a Q-value.
 pub const Q_STEP: f32 = 0.5;
 
@@ -256,7 +263,7 @@ pub fn to_advice(t: &Trigger, answer: &Answer, advice_id: u32, round: u8, source
     match answer {
         Answer::Action(x) => {
             let _ = a.actions.push(*x);
-            a.ttl_ms = if t.situation() == Situation::HighRiskAvoidance { 400 } else { 500 };
+            a.ttl_ms = if t.situation() == Situation::HighRiskAvoidance { HIGH_RISK_TTL_MS } else { 500 };
         }
         Answer::Actions(v) => {
             a.actions = v.iter().copied().take(MAX_ADVICE_ACTIONS).collect::<HVec<_, MAX_ADVICE_ACTIONS>>();
@@ -294,6 +301,20 @@ mod tests {
 
     fn of(s: Situation) -> Trigger {
         all(Policy::QLearning).into_iter().find(|t| t.situation() == s).unwrap()
+    }
+
+    #[test]
+    fn high_risk_asks_again_once_its_answer_has_run_out_and_not_before() {
+        let d = hybridnav_firmware::config::DecisionConfig::default();
+        let cooldown = d.cooldown_ms[Situation::HighRiskAvoidance.index()];
+        let agent_step_ms = 10 * u32::from(hybridnav_firmware::config::LearningConfig::default().agent_period_steps);
+        let ttl = u32::from(HIGH_RISK_TTL_MS);
+        assert!(cooldown > ttl, "a new trigger would cut the answer being driven short ({cooldown} ≤ {ttl} ms)");
+        assert!(
+            cooldown <= ttl + agent_step_ms,
+            "a danger that remains goes unasked-about for {} ms after the answer ran out",
+            cooldown - ttl
+        );
     }
 
     #[test]
