@@ -34,7 +34,7 @@ def main(out, cell):
                 continue
             path = os.path.join(out, "decisions", f"{cell}-{scenario}-{m}.jsonl")
             if not os.path.exists(path):
-                sys.exit(f"{path} missing: was the cell run with --oracle or --decisions?")
+                sys.exit(f"{path} missing: is {cell} an advised cell of this run?")
             hr = collections.defaultdict(list)
             with open(path) as f:
                 for line in f:

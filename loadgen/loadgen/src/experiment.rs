@@ -171,6 +171,11 @@ pub struct ExperimentArgs {
     /// advised cell. Default: the firmware's (80).
     #[arg(long)]
     critical_mm: Option<u16>,
+    /// High-risk avoidance does not fire again within this time of its last
+    /// trigger, ms, in every advised cell. Default: the firmware's
+    /// (`HIGH_RISK_COOLDOWN_MS`, 500).
+    #[arg(long)]
+    high_risk_cooldown_ms: Option<u32>,
 }
 
 fn parse_situation(name: &str) -> Result<Situation, String> {
@@ -215,6 +220,9 @@ impl ExperimentArgs {
         }
         if let Some(mm) = self.critical_mm {
             c.decision.critical_mm = mm;
+        }
+        if let Some(ms) = self.high_risk_cooldown_ms {
+            c.decision.cooldown_ms[Situation::HighRiskAvoidance.index()] = ms;
         }
         c
     }
@@ -969,6 +977,12 @@ fn setup_md(a: &ExperimentArgs) -> String {
     if let Some(mm) = a.critical_mm {
         let _ = writeln!(md, "High-risk avoidance fires at a reading of {mm} mm or less (`--critical-mm`).\n");
     }
+    if let Some(ms) = a.high_risk_cooldown_ms {
+        let _ = writeln!(
+            md,
+            "High-risk avoidance may fire again {ms} ms after its last trigger (`--high-risk-cooldown-ms`).\n"
+        );
+    }
     md
 }
 
@@ -1278,6 +1292,14 @@ mod tests {
         assert_eq!(enabled(&args(&[])), [true; 7], "all seven by default");
         assert_eq!(args(&[]).controller().decision.critical_mm, 80, "the firmware's threshold by default");
         assert_eq!(args(&["--critical-mm", "120"]).controller().decision.critical_mm, 120);
+        let hr_cooldown =
+            |a: &ExperimentArgs| a.controller().decision.cooldown_ms[Situation::HighRiskAvoidance.index()];
+        assert_eq!(
+            hr_cooldown(&args(&[])),
+            hybridnav_firmware::config::HIGH_RISK_COOLDOWN_MS,
+            "the firmware's by default"
+        );
+        assert_eq!(hr_cooldown(&args(&["--high-risk-cooldown-ms", "2000"])), 2000);
         let a = args(&["--situations", "high_risk_avoidance,adaptive_speed", "--methods", "q-llm,dqn-llm"]);
         let want = [true, false, false, false, false, false, true];
         assert_eq!(enabled(&a), want);

@@ -371,7 +371,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
             Ok(reqs) => {
                 for req in reqs {
                     stats.requests.fetch_add(1, Ordering::Relaxed);
-                    let job = Job { req, received: Instant::now(), seq };
+                    let mut job = Job { req, received: Instant::now(), seq };
                     seq += 1;
                     if worker::deadline_of(&job.req, margin).is_none() {
                         // Already too late: the fallback answers now, the queue never sees it.
@@ -384,6 +384,9 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                         let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
                         if let Some(d) = worker::provisional(&job.req, &cfg.llm, id) {
                             publish(&mut advice, &job, &d, &stats);
+                            if cfg.llm.final_within_ttl {
+                                job.cap_deadline(Duration::from_millis(u64::from(d.advice.ttl_ms)));
+                            }
                         }
                     }
                     let n = queue.push(job) as u64;

@@ -6,7 +6,9 @@
 //! taken — or already when it arrives — is answered by the fallback, never by
 //! the model. A model answer that does not parse or validate, a model error and
 //! a missed deadline are answered by the fallback too; each case is counted by
-//! its [`FallbackReason`].
+//! its [`FallbackReason`]. An anytime request, answered provisionally by the
+//! rules, keeps the model only while the model's answer could still replace
+//! the provisional one ([`Job::cap_deadline`]).
 
 use crate::engine::{Engine, EngineError, Generation};
 use hybridnav_advice::{Answer, Rules, candidates, fallback_with, parse, to_advice};
@@ -32,6 +34,19 @@ pub struct Job {
 impl Job {
     fn key(&self) -> (u8, u64, u64) {
         (self.req.header.priority, self.req.header.deadline_ns, self.seq)
+    }
+
+    /// Anytime advice (`llm.final_within_ttl`): the model's answer can replace
+    /// the provisional one only while that one is driven, for its `ttl` — the
+    /// firmware ignores a final advice after it (controller docs, *Anytime
+    /// advice*). So the model's deadline for this job becomes the earlier of
+    /// the request's and `ttl` from now; past it the queue and the deadline
+    /// answer the job with the rules as for any deadline. Never later than
+    /// the request's own deadline.
+    pub fn cap_deadline(&mut self, ttl: Duration) {
+        let useful_until = now_ns().saturating_add(ttl.as_nanos() as u64);
+        let d = &mut self.req.header.deadline_ns;
+        *d = (*d).min(useful_until);
     }
 }
 
@@ -529,6 +544,22 @@ mod tests {
         );
         q.close();
         assert!(q.pop(Duration::from_secs(5)).is_none(), "closed: no wait");
+    }
+
+    #[test]
+    fn an_anytime_job_leaves_the_queue_when_its_provisional_answer_runs_out_not_at_the_request_deadline() {
+        let q = Queue::default();
+        let mut job = Job { req: request(Situation::NavigationOptimization, 0, 800), received: Instant::now(), seq: 0 };
+        job.cap_deadline(Duration::ZERO);
+        q.push(job);
+        let mut long = Job { req: request(Situation::HighRiskAvoidance, 0, 800), received: Instant::now(), seq: 1 };
+        let before = long.req.header.deadline_ns;
+        long.cap_deadline(Duration::from_secs(10));
+        assert_eq!(long.req.header.deadline_ns, before, "a TTL longer than the deadline must not lengthen it");
+        q.push(long);
+        let expired = q.take_expired(Duration::ZERO);
+        assert_eq!(expired.iter().map(|j| j.seq).collect::<Vec<_>>(), [0], "only the job past its provisional's TTL");
+        assert!(!q.is_empty(), "the job within its deadline waits for the model");
     }
 
     #[test]

@@ -163,6 +163,17 @@ pub struct LlmConfig {
     /// `high_risk_avoidance`, `deadlock_resolution`, `navigation_optimization`
     /// (the model's ~0.1–0.5 s comes too late for them otherwise). Empty: off.
     pub anytime: Vec<String>,
+    /// Anytime advice: true, the model works on a request only while its
+    /// answer could still replace the provisional one — the firmware ignores
+    /// a final advice that arrives after the provisional advice's TTL (400 ms
+    /// for high risk, 500 ms for a navigation turn) — so the model's deadline
+    /// becomes the earlier of the request's and that TTL from the request's
+    /// arrival. Default false, the request's deadline (`prompt.deadline_ms`):
+    /// with true, the calibration saw no high-risk answer in time, so it never
+    /// learnt to keep the model off high risk, and the model spent 400 ms on
+    /// every high-risk trigger instead (docs/experiment.md, *Asking again when
+    /// the danger remains*; `configs/final-within-ttl.toml`).
+    pub final_within_ttl: bool,
     /// With `fallback_only`: hold every answer back this long after the request
     /// arrived, ms — the rules at the model's latency, an ablation that separates
     /// timing from content. Default 0.
@@ -270,6 +281,7 @@ impl Default for LlmConfig {
             anytime: ["high_risk_avoidance", "deadlock_resolution", "navigation_optimization"]
                 .map(String::from)
                 .to_vec(),
+            final_within_ttl: false,
             rules_delay_ms: 0,
             rules_speed: DEFAULT_RULES_SPEED,
             rules_deadlock_steps: DEFAULT_RULES_DEADLOCK_STEPS,
