@@ -171,8 +171,9 @@ pub struct DecisionConfig {
 /// cut the answer being driven short. With 2 s, the robot drove back into
 /// what it had just turned from before it could ask again: on twenty
 /// generated worlds (docs/experiment.md, *Asking again when the danger
-/// remains*) 23 of Q+rules' 25 static collisions came within 2 s of the last
-/// high-risk trigger.
+/// remains*) 24 of Q+rules' 26 static collisions came 0.5–2 s after the
+/// last high-risk trigger — after its answer had run out, before it could
+/// ask again.
 pub const HIGH_RISK_COOLDOWN_MS: u32 = 500;
 
 impl Default for DecisionConfig {
