@@ -482,7 +482,11 @@ fn an_episode_end_closes_every_horizon_with_its_end_and_terminal_reward() {
         c.step(&readings([60, 2000, 2000], 5.0 + 0.001 * k as f32), t + k * 10_000);
     }
     let hz = horizons(&decode(c.end_episode(EpisodeEnd::Collision, t + 51 * 10_000)));
-    assert_eq!(hz.len(), 1);
+    // The reading stayed critical, so high risk asked again once its cooldown
+    // (HIGH_RISK_COOLDOWN_MS) had run out: both horizons close with the episode.
+    let again = u64::from(hybridnav_firmware::config::HIGH_RISK_COOLDOWN_MS) / 10;
+    assert_eq!(hz.len(), if again <= 50 { 2 } else { 1 }, "one horizon per trigger");
+    assert!(hz.iter().all(|h| h.end == HorizonEnd::Collision));
     let h = &hz[0];
     assert_eq!((h.trigger_id, h.advice_id, h.end, h.elapsed_ms), (id, 0, HorizonEnd::Collision, 500));
     assert_eq!(h.progress_mm, -50);
