@@ -8,10 +8,11 @@
 //!
 //! * scored answers (with a log-probability margin): the threshold θ is the
 //!   margin above which following the model gained the most in total, among
-//!   thresholds that keep at least `min_kept` decisions; if no threshold gains
-//!   anything, θ = [`MARGIN_NEVER`] (the rules always answer);
-//! * generated answers (no margin): all or nothing — θ = 0 when they gained
-//!   in total, else [`MARGIN_NEVER`];
+//!   thresholds that keep at least `min_kept` decisions whose gain is clear
+//!   of noise ([`clearly_gains`]); if none does, θ = [`MARGIN_NEVER`] (the
+//!   rules always answer);
+//! * generated answers (no margin): all or nothing — θ = 0 when their gain is
+//!   clear of noise, else [`MARGIN_NEVER`];
 //! * fewer than `min_kept` labelled decisions (none included: every situation
 //!   the cell may ask in gets a row): no threshold — too little to judge
 //!   either way, so the configured `llm.min_margin` (the prior; without one,
@@ -53,6 +54,24 @@ pub struct Calibration {
 /// `min_kept` of `loadgen experiment` and `loadgen oracle --calibrate`).
 pub const MIN_KEPT: usize = 5;
 
+/// Whether `gains` (the model's over the rules', one per decision) show a
+/// gain beyond noise: their mean at least one standard error above zero
+/// (fewer than two: no). The best of many thresholds over a handful of
+/// labels is positive by chance alone — in run 9 of docs/experiment.md
+/// (*Asking again when the danger remains*) the old rule, the most total gain,
+/// kept the model on high risk for 5 of 10 labelled decisions gaining +0.24
+/// in all, and the model then lost 16 static points to the rules — so the
+/// kept decisions must also clear their own spread.
+pub fn clearly_gains(gains: &[f32]) -> bool {
+    let n = gains.len();
+    if n < 2 {
+        return false;
+    }
+    let mean = gains.iter().sum::<f32>() / n as f32;
+    let var = gains.iter().map(|g| (g - mean).powi(2)).sum::<f32>() / (n - 1) as f32;
+    mean > (var / n as f32).sqrt()
+}
+
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions.
 pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situation]) -> Vec<Calibration> {
@@ -77,17 +96,18 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situ
                 (None, 0, 0.0)
             } else if rows.iter().all(|r| r.0.is_some()) {
                 rows.sort_by(|a, b| b.0.unwrap_or(0.0).total_cmp(&a.0.unwrap_or(0.0)));
+                let gains: Vec<f32> = rows.iter().map(|r| r.1).collect();
                 let mut best = (Some(MARGIN_NEVER), 0usize, 0.0f32);
                 let mut acc = 0.0f32;
                 for (i, (m, g)) in rows.iter().enumerate() {
                     acc += g;
                     let next_differs = rows.get(i + 1).is_none_or(|nx| nx.0 != *m);
-                    if i + 1 >= min_kept && next_differs && acc > best.2 {
+                    if i + 1 >= min_kept && next_differs && acc > best.2 && clearly_gains(&gains[..=i]) {
                         best = (Some(m.unwrap_or(0.0)), i + 1, acc);
                     }
                 }
                 best
-            } else if total > 0.0 {
+            } else if clearly_gains(&rows.iter().map(|r| r.1).collect::<Vec<_>>()) {
                 (Some(0.0), n, total)
             } else {
                 (Some(MARGIN_NEVER), 0, 0.0)
@@ -180,9 +200,36 @@ mod tests {
         // Overrides that never helped: the rules always answer.
         let rs = vec![rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
         assert_eq!(calibrate(&rs, 1, &[])[0].threshold, Some(MARGIN_NEVER));
-        // Generated answers (no margin): all or nothing by their total gain.
-        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.5, 0.0)], 1, &[])[0].threshold, Some(0.0));
+        // Generated answers (no margin): all or nothing by their gain.
+        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.0, 0.8)], 1, &[])[0].threshold, Some(0.0));
         assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1, &[])[0].threshold, Some(MARGIN_NEVER));
+    }
+
+    /// A threshold whose kept decisions gained in total but within their own
+    /// spread is the pick of the noise: the rules answer (run 9's high-risk
+    /// calibration, docs/experiment.md).
+    #[test]
+    fn a_gain_within_its_own_noise_keeps_the_rules() {
+        // Five kept overrides, +0.25 in all, two of them losing big.
+        let noisy = vec![
+            rec(Some(3.0), 0.0, 2.0),
+            rec(Some(2.9), 0.0, 2.0),
+            rec(Some(2.8), 2.0, 0.0),
+            rec(Some(2.7), 2.0, 0.25),
+            rec(Some(2.6), 0.0, 0.0),
+            rec(Some(0.5), 3.0, 0.0),
+        ];
+        let c = &calibrate(&noisy, 5, &[])[0];
+        assert_eq!((c.threshold, c.kept), (Some(MARGIN_NEVER), 0), "{c:?}");
+        // The same total, from steady gains, is kept.
+        let steady: Vec<_> = [3.0, 2.9, 2.8, 2.7, 2.6].iter().map(|m| rec(Some(*m), 0.0, 0.05)).collect();
+        let c = &calibrate(&steady, 5, &[])[0];
+        assert_eq!((c.threshold, c.kept), (Some(2.6), 5), "{c:?}");
+        // Generated answers: the same rule for all or nothing.
+        let generated: Vec<_> = [2.0, 2.0, -2.0, -1.75, 0.0].iter().map(|g| rec(None, 0.0, *g)).collect();
+        assert_eq!(calibrate(&generated, 5, &[])[0].threshold, Some(MARGIN_NEVER));
+        assert!(!clearly_gains(&[1.0]), "one decision is no evidence");
+        assert!(clearly_gains(&[1.0, 1.1, 0.9]));
     }
 
     /// Too few labels decide nothing, either way: a situation with fewer than
