@@ -32,7 +32,7 @@ def main(out, cell):
         for (s, m), eps in sorted(episodes.items()):
             if s != scenario:
                 continue
-            path = os.path.join(out, "decisions", f"{cell}-{scenario}-{m}.jsonl")
+            path = os.path.join(out, "decisions", f"{cell.replace('/', '-')}-{scenario}-{m}.jsonl")
             if not os.path.exists(path):
                 sys.exit(f"{path} missing: is {cell} an advised cell of this run?")
             hr = collections.defaultdict(list)

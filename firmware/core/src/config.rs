@@ -165,15 +165,18 @@ pub struct DecisionConfig {
 }
 
 /// HighRiskAvoidance's default cooldown, ms: one high-risk answer's TTL
-/// (400 ms, `hybridnav_advice::answer::HIGH_RISK_TTL_MS`) plus one 100 ms
-/// agent step. A reading still at or below `critical_mm` when the answer has
-/// run out asks again at the next agent step; a trigger inside the TTL would
-/// cut the answer being driven short. With 2 s, the robot drove back into
-/// what it had just turned from before it could ask again: on twenty
-/// generated worlds (docs/experiment.md, *Asking again when the danger
-/// remains*) 24 of Q+rules' 26 static collisions came 0.5–2 s after the
-/// last high-risk trigger — after its answer had run out, before it could
-/// ask again.
+/// (400 ms, `hybridnav_advice::answer::HIGH_RISK_TTL_MS`) plus 100 ms, one
+/// agent step. High risk is checked at every 10 ms control step, so a reading
+/// still at or below `critical_mm` 500 ms after the trigger asks again then:
+/// about one agent step of the local policy after the answer has run out,
+/// when the answer came within a few ms of the trigger (the rules'
+/// provisional answer does). An answer that takes longer than 100 ms (the
+/// `rules-delayed` and `no-anytime` ablations) is cut short by the next
+/// trigger. With 2 s, the robot drove back into what it had just turned from
+/// before it could ask again: on twenty generated worlds (docs/experiment.md,
+/// *Asking again when the danger remains*) 24 of Q+rules' 26 static
+/// collisions came within 2 s of the last high-risk trigger, only 1 within
+/// 0.5 s — after its answer had run out, before it could ask again.
 pub const HIGH_RISK_COOLDOWN_MS: u32 = 500;
 
 impl Default for DecisionConfig {

@@ -55,7 +55,7 @@ pub struct Calibration {
 pub const MIN_KEPT: usize = 5;
 
 /// Whether `gains` (the model's over the rules', one per decision) show a
-/// gain beyond noise: their mean at least one standard error above zero
+/// gain beyond noise: their mean more than one standard error above zero
 /// (fewer than two: no). The best of many thresholds over a handful of
 /// labels is positive by chance alone — in run 9 of docs/experiment.md
 /// (*Asking again when the danger remains*) the old rule, the most total gain,
@@ -221,8 +221,10 @@ mod tests {
         ];
         let c = &calibrate(&noisy, 5, &[])[0];
         assert_eq!((c.threshold, c.kept), (Some(MARGIN_NEVER), 0), "{c:?}");
-        // The same total, from steady gains, is kept.
-        let steady: Vec<_> = [3.0, 2.9, 2.8, 2.7, 2.6].iter().map(|m| rec(Some(*m), 0.0, 0.05)).collect();
+        // The same total, from steady gains, is kept — judged on the kept
+        // decisions, not on the unsure loser below them.
+        let mut steady: Vec<_> = [3.0, 2.9, 2.8, 2.7, 2.6].iter().map(|m| rec(Some(*m), 0.0, 0.05)).collect();
+        steady.push(rec(Some(0.1), 3.0, 0.0));
         let c = &calibrate(&steady, 5, &[])[0];
         assert_eq!((c.threshold, c.kept), (Some(2.6), 5), "{c:?}");
         // Generated answers: the same rule for all or nothing.

@@ -160,8 +160,9 @@ pub const PARAM_TTL_MS: u16 = 3000;
 /// How long a high-risk avoidance answer is driven, ms. The firmware's
 /// default high-risk cooldown
 /// ([`hybridnav_firmware::config::HIGH_RISK_COOLDOWN_MS`]) is this plus one
-/// agent step, so that a danger that remains is asked about again as soon as
-/// the answer has run out, and not before.
+/// agent step, so that a danger that remains is asked about again soon after
+/// an answer that came at once (the rules' provisional one) has run out, and
+/// not before.
 pub const HIGH_RISK_TTL_MS: u16 = 400;
 
 /// The size of one `raise`/`lower` step on a Q-value.
@@ -309,6 +310,8 @@ mod tests {
         let cooldown = d.cooldown_ms[Situation::HighRiskAvoidance.index()];
         let agent_step_ms = 10 * u32::from(hybridnav_firmware::config::LearningConfig::default().agent_period_steps);
         let ttl = u32::from(HIGH_RISK_TTL_MS);
+        // Both count from the trigger when the answer is applied at once (the
+        // rules' provisional answer, within a few ms).
         assert!(cooldown > ttl, "a new trigger would cut the answer being driven short ({cooldown} ≤ {ttl} ms)");
         assert!(
             cooldown <= ttl + agent_step_ms,

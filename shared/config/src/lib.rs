@@ -166,9 +166,10 @@ pub struct LlmConfig {
     /// Anytime advice: true, the model works on a request only while its
     /// answer could still replace the provisional one — the firmware ignores
     /// a final advice that arrives after the provisional advice's TTL (400 ms
-    /// for high risk, 500 ms for a navigation turn) — so the model's deadline
-    /// becomes the earlier of the request's and that TTL from the request's
-    /// arrival. Default false, the request's deadline (`prompt.deadline_ms`):
+    /// for high risk, 500 ms for a navigation turn, 400 ms per step of a
+    /// deadlock sequence) — so the model's deadline becomes the earlier of the
+    /// request's and that TTL from the request's arrival (less
+    /// `deadline_margin_ms`, as every deadline). Default false, the request's deadline (`prompt.deadline_ms`):
     /// with true, the calibration saw no high-risk answer in time, so it never
     /// learnt to keep the model off high risk, and the model spent 400 ms on
     /// every high-risk trigger instead (docs/experiment.md, *Asking again when
