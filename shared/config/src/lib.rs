@@ -169,11 +169,12 @@ pub struct LlmConfig {
     /// for high risk, 500 ms for a navigation turn, 400 ms per step of a
     /// deadlock sequence) — so the model's deadline becomes the earlier of the
     /// request's and that TTL from the request's arrival (less
-    /// `deadline_margin_ms`, as every deadline). Default false, the request's deadline (`prompt.deadline_ms`):
-    /// with true, the calibration saw no high-risk answer in time, so it never
-    /// learnt to keep the model off high risk, and the model spent 400 ms on
-    /// every high-risk trigger instead (docs/experiment.md, *Asking again when
-    /// the danger remains*; `configs/final-within-ttl.toml`).
+    /// `deadline_margin_ms`, as every deadline). Default false, the request's
+    /// deadline (`prompt.deadline_ms`): with true, the calibration saw no
+    /// high-risk answer in time, so it never learnt to keep the model off high
+    /// risk, and the model spent 400 ms on every high-risk trigger instead
+    /// (docs/experiment.md, *Asking again when the danger remains*;
+    /// `configs/final-within-ttl.toml`).
     pub final_within_ttl: bool,
     /// With `fallback_only`: hold every answer back this long after the request
     /// arrived, ms — the rules at the model's latency, an ablation that separates
