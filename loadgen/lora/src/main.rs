@@ -18,7 +18,7 @@ struct Args {
     /// Decision files to train on (JSON lines of `loadgen sim --oracle --decisions`).
     #[arg(long, value_delimiter = ',', required = true)]
     train: Vec<PathBuf>,
-    /// Held-out decision files: the training step with the least loss on them is kept, and they are reported.
+    /// Held-out decision files: the training step whose argmax choices have the least regret on them is kept (the base model unless one beats it), and they are reported.
     #[arg(long, value_delimiter = ',')]
     validation: Vec<PathBuf>,
     /// The model (GGUF) the adapter is for.

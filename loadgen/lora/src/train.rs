@@ -129,6 +129,18 @@ impl Batch {
         (p * &self.regret)?.sum(D::Minus1)?.mean_all()
     }
 
+    /// The mean regret of the candidate each example's argmax picks: what
+    /// the worker's ranking would cost under `adapter` (or the base model).
+    pub fn choice_regret(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<f32> {
+        if self.is_empty() {
+            return Ok(0.0);
+        }
+        let regret = self.regret.to_vec2::<f32>()?;
+        let chosen = self.choices(head, adapter)?;
+        let total: f32 = chosen.iter().zip(&regret).map(|((i, _), r)| r.get(*i).copied().unwrap_or(0.0)).sum();
+        Ok(total / self.len() as f32)
+    }
+
     /// The candidate each example's argmax picks and its logit margin over
     /// the next best (infinite with one candidate).
     pub fn choices(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<Vec<(usize, f32)>> {
@@ -173,15 +185,16 @@ impl Default for TrainConfig {
     }
 }
 
-/// The trained adapter and its loss curve.
+/// The trained adapter and its curve.
 #[derive(Debug, Clone)]
 pub struct Trained {
-    /// The adapter at the step of least validation loss (training loss
-    /// without validation examples).
+    /// The adapter at the step whose argmax choices have the least mean
+    /// regret on the validation examples (on the training examples without
+    /// any); step 0, the base model, unless a later step is strictly better.
     pub adapter: Adapter,
     /// That step.
     pub step: usize,
-    /// (step, training loss, validation loss) every 10 steps.
+    /// (step, training loss, validation choice regret) every 10 steps.
     pub curve: Vec<(usize, f32, f32)>,
 }
 
@@ -197,6 +210,12 @@ fn init(rank: usize, n_ff: usize, n_embd: usize, seed: u64) -> candle_core::Resu
 }
 
 /// Trains an adapter on `train`, keeping the step that does best on `val`.
+///
+/// The loss trained on is the expected regret of a softmax draw (smooth); the
+/// step kept is judged by the regret of the argmax choice, which is what the
+/// worker makes. The two can part: at the 500 ms cooldown's decisions the
+/// step of least held-out loss chose worse than the base model
+/// (docs/lora.md).
 pub fn train(head: &Head, train: &Batch, val: &Batch, cfg: &TrainConfig) -> candle_core::Result<Trained> {
     let (n_ff, n_embd) = (train.x.dim(1)?, train.residual.dim(1)?);
     let (a, b) = init(cfg.rank, n_ff, n_embd, cfg.seed)?;
@@ -210,7 +229,7 @@ pub fn train(head: &Head, train: &Batch, val: &Batch, cfg: &TrainConfig) -> cand
     };
     let judge = |ad: &Adapter| -> candle_core::Result<f32> {
         let on = if val.is_empty() { train } else { val };
-        on.loss(head, Some(ad))?.to_scalar::<f32>()
+        on.choice_regret(head, Some(ad))
     };
     let first = snapshot()?;
     let mut best = (judge(&first)?, 0, first);
@@ -282,7 +301,36 @@ mod tests {
         let t = train(&h, &tb, &vb, &cfg).unwrap();
         let after = accuracy(&vb, &h, Some(&t.adapter), &va);
         assert!(before < 0.7 && after > 0.85, "held-out accuracy {before} → {after}");
-        assert!(t.step > 0 && t.curve.last().unwrap().2 < base, "{:?}", t.curve);
+        let base_choice = vb.choice_regret(&h, None).unwrap();
+        assert!(t.step > 0 && t.curve.last().unwrap().2 < base_choice, "{:?}", t.curve);
+    }
+
+    #[test]
+    fn the_kept_step_is_the_one_whose_choices_regret_least_on_held_out_and_else_the_base() {
+        let h = head();
+        let cfg = TrainConfig { rank: 2, alpha: 2.0, steps: 100, lr: 2e-2, weight_decay: 0.0, seed: 3 };
+        let tb = Batch::new(&h, &examples(200, 1)).unwrap();
+        // Held out by the same rule: a later step is kept, and the curve's
+        // figure for it is the regret of its argmax choices.
+        let same = Batch::new(&h, &examples(100, 2)).unwrap();
+        let t = train(&h, &tb, &same, &cfg).unwrap();
+        let reported = t.curve.iter().find(|c| c.0 == t.step).map(|c| c.2);
+        assert!(t.step > 0, "{:?}", t.curve);
+        assert_eq!(reported, Some(same.choice_regret(&h, Some(&t.adapter)).unwrap()), "{:?}", t.curve);
+        let least = t.curve.iter().map(|c| c.2).fold(f32::INFINITY, f32::min);
+        assert_eq!(reported, Some(least), "the least held-out choice regret is kept: {:?}", t.curve);
+        // Held out by the opposite rule: every step that learns chooses worse
+        // there, so the base model is kept.
+        let mut va = examples(100, 2);
+        for e in &mut va {
+            e.acceptable = vec![false, e.acceptable[2], e.acceptable[1]];
+            e.regret = e.acceptable.iter().map(|a| if *a { 0.0 } else { 1.0 }).collect();
+        }
+        let opposite = Batch::new(&h, &va).unwrap();
+        let t = train(&h, &tb, &opposite, &cfg).unwrap();
+        let base = opposite.choice_regret(&h, None).unwrap();
+        assert!(t.curve.last().unwrap().2 > base, "training learnt the training rule: {:?}", t.curve);
+        assert_eq!((t.step, opposite.choice_regret(&h, Some(&t.adapter)).unwrap()), (0, base));
     }
 
     #[test]
