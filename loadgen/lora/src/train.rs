@@ -131,9 +131,16 @@ impl Batch {
 
     /// The mean regret of the candidate each example's argmax picks: what
     /// the worker's ranking would cost under `adapter` (or the base model).
+    /// 0 for an empty batch; infinite where a candidate's logit is not finite
+    /// (a diverged step), so that such a step is never kept. A candidate
+    /// whose regret was not finite counts as costless, as in [`Batch::loss`].
     pub fn choice_regret(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<f32> {
         if self.is_empty() {
             return Ok(0.0);
+        }
+        let logits = self.logits(head, adapter)?.to_vec2::<f32>()?;
+        if logits.iter().zip(&self.sizes).any(|(row, &k)| row.iter().take(k).any(|l| !l.is_finite())) {
+            return Ok(f32::INFINITY);
         }
         let regret = self.regret.to_vec2::<f32>()?;
         let chosen = self.choices(head, adapter)?;
@@ -318,7 +325,8 @@ mod tests {
         assert!(t.step > 0, "{:?}", t.curve);
         assert_eq!(reported, Some(same.choice_regret(&h, Some(&t.adapter)).unwrap()), "{:?}", t.curve);
         let least = t.curve.iter().map(|c| c.2).fold(f32::INFINITY, f32::min);
-        assert_eq!(reported, Some(least), "the least held-out choice regret is kept: {:?}", t.curve);
+        let first_least = t.curve.iter().find(|c| c.2 == least).map(|c| c.0);
+        assert_eq!(Some(t.step), first_least, "the first step of least held-out choice regret is kept: {:?}", t.curve);
         // Held out by the opposite rule: every step that learns chooses worse
         // there, so the base model is kept.
         let mut va = examples(100, 2);
@@ -331,6 +339,17 @@ mod tests {
         let base = opposite.choice_regret(&h, None).unwrap();
         assert!(t.curve.last().unwrap().2 > base, "training learnt the training rule: {:?}", t.curve);
         assert_eq!((t.step, opposite.choice_regret(&h, Some(&t.adapter)).unwrap()), (0, base));
+    }
+
+    #[test]
+    fn a_diverged_adapter_chooses_at_infinite_regret() {
+        let h = head();
+        let b = Batch::new(&h, &examples(10, 5)).unwrap();
+        let nan = Tensor::full(f32::NAN, (8, 2), &Device::Cpu).unwrap();
+        let (a, _) = init(2, 16, 8, 1).unwrap();
+        let diverged = Adapter { rank: 2, alpha: 2.0, a: a.as_tensor().clone(), b: nan };
+        assert_eq!(b.choice_regret(&h, Some(&diverged)).unwrap(), f32::INFINITY);
+        assert!(b.choice_regret(&h, None).unwrap().is_finite());
     }
 
     #[test]
