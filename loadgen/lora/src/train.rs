@@ -138,35 +138,37 @@ impl Batch {
         if self.is_empty() {
             return Ok(0.0);
         }
-        let logits = self.logits(head, adapter)?.to_vec2::<f32>()?;
-        if logits.iter().zip(&self.sizes).any(|(row, &k)| row.iter().take(k).any(|l| !l.is_finite())) {
+        let rows = self.candidate_logits(head, adapter)?;
+        if rows.iter().flatten().any(|l| !l.is_finite()) {
             return Ok(f32::INFINITY);
         }
         let regret = self.regret.to_vec2::<f32>()?;
-        let chosen = self.choices(head, adapter)?;
-        let total: f32 = chosen.iter().zip(&regret).map(|((i, _), r)| r.get(*i).copied().unwrap_or(0.0)).sum();
+        let total: f32 = rows.iter().zip(&regret).map(|(row, r)| r.get(pick(row).0).copied().unwrap_or(0.0)).sum();
         Ok(total / self.len() as f32)
     }
 
     /// The candidate each example's argmax picks and its logit margin over
     /// the next best (infinite with one candidate).
     pub fn choices(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<Vec<(usize, f32)>> {
-        let l = self.logits(head, adapter)?.to_vec2::<f32>()?;
-        Ok(l.iter()
-            .zip(&self.sizes)
-            .map(|(row, &k)| {
-                let row = &row[..k.min(row.len())];
-                let best = (0..row.len()).max_by(|a, b| row[*a].total_cmp(&row[*b])).unwrap_or(0);
-                let second = row
-                    .iter()
-                    .enumerate()
-                    .filter(|(i, _)| *i != best)
-                    .map(|(_, v)| *v)
-                    .fold(f32::NEG_INFINITY, f32::max);
-                (best, row.get(best).map_or(f32::NAN, |b| b - second))
-            })
-            .collect())
+        Ok(self.candidate_logits(head, adapter)?.iter().map(|row| pick(row)).collect())
     }
+
+    /// Each example's logits at its own candidates (padding dropped).
+    fn candidate_logits(&self, head: &Head, adapter: Option<&Adapter>) -> candle_core::Result<Vec<Vec<f32>>> {
+        let mut l = self.logits(head, adapter)?.to_vec2::<f32>()?;
+        for (row, &k) in l.iter_mut().zip(&self.sizes) {
+            row.truncate(k);
+        }
+        Ok(l)
+    }
+}
+
+/// The argmax of one example's candidate logits and its margin over the next
+/// best (infinite with one candidate; NaN with none).
+fn pick(row: &[f32]) -> (usize, f32) {
+    let best = (0..row.len()).max_by(|a, b| row[*a].total_cmp(&row[*b])).unwrap_or(0);
+    let second = row.iter().enumerate().filter(|(i, _)| *i != best).map(|(_, v)| *v).fold(f32::NEG_INFINITY, f32::max);
+    (best, row.get(best).map_or(f32::NAN, |b| b - second))
 }
 
 /// How the adapter is trained.
