@@ -401,7 +401,7 @@ mod tests {
             let t = of(s);
             let d = recorded(&t, None);
             assert_eq!(d, recorded(&t, Some(default)));
-            let changed = hybridnav_advice::Rules { speeds: [0.2, 0.3, 0.4], deadlock_steps: 1 };
+            let changed = hybridnav_advice::Rules { speeds: [0.2, 0.3, 0.4], deadlock_steps: 1, ..default };
             assert_ne!(d, recorded(&t, Some(changed)), "{s:?}: {d}");
         }
     }

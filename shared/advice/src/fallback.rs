@@ -5,7 +5,7 @@
 //! | situation | rule |
 //! |---|---|
 //! | HighRiskAvoidance | turn toward the more open of front-left/front-right (ties: toward the goal); stop if both sides are close |
-//! | DeadlockResolution | turn twice toward the more open side (the other side if that one is close), then forward — or a third turn when the front is close; stop if both sides are close (`llm.rules_deadlock_steps` = 1: the first turn alone; default 3, the whole sequence) |
+//! | DeadlockResolution | turn twice toward the more open side (the other side if that one is close), then forward — or a third turn when the front is close; stop if both sides are close (`llm.rules_deadlock_steps` = 1: the first turn alone; default 3, the whole sequence). With `llm.rules_deadlock_escape = "goal-turn-forward-forward"`: one turn toward the goal's side (the other side if that one is close), then forward twice; three turns when the front is close; as the default if both sides are close |
 //! | NavigationOptimization | forward when the front is Far and the goal within ±45°; else turn toward the goal if that side is not close; else toward the more open side |
 //! | QTableEnhancement | each listed entry: raise if its action is safe in its state, lower if it drives toward a close reading |
 //! | AdaptiveExploration | increase when the recent mean rewards are flat (spread < 0.02) and negative, else decrease |
@@ -14,7 +14,8 @@
 
 use crate::allowed_actions;
 use crate::answer::{Answer, Change, Q_STEP};
-use crate::facts::{Density, RewardTrend, facts};
+use crate::facts::{Density, Facts, RewardTrend, facts};
+use hybridnav_config::DeadlockEscape;
 use hybridnav_protocol::{Action, QAdjust, Trigger, TriggerContext};
 
 fn safe_turn(t: &Trigger, preferred: Action) -> Action {
@@ -24,7 +25,7 @@ fn safe_turn(t: &Trigger, preferred: Action) -> Action {
 }
 
 /// The settings of the rule-based advisor (`llm.rules_speed`,
-/// `llm.rules_deadlock_steps`).
+/// `llm.rules_deadlock_steps`, `llm.rules_deadlock_escape`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rules {
     /// AdaptiveSpeed's answers at high, medium and low obstacle density.
@@ -34,6 +35,8 @@ pub struct Rules {
     /// config allows 1 or 3: a two-step answer is not among the
     /// [`crate::candidates`] that the oracle and the model choose from).
     pub deadlock_steps: u8,
+    /// Which escape a deadlock is answered with.
+    pub deadlock_escape: DeadlockEscape,
 }
 
 impl Default for Rules {
@@ -41,14 +44,36 @@ impl Default for Rules {
         Rules {
             speeds: hybridnav_config::DEFAULT_RULES_SPEED,
             deadlock_steps: hybridnav_config::DEFAULT_RULES_DEADLOCK_STEPS,
+            deadlock_escape: DeadlockEscape::default(),
         }
     }
 }
 
 impl From<&hybridnav_config::LlmConfig> for Rules {
     fn from(c: &hybridnav_config::LlmConfig) -> Self {
-        Rules { speeds: c.rules_speed, deadlock_steps: c.rules_deadlock_steps }
+        Rules {
+            speeds: c.rules_speed,
+            deadlock_steps: c.rules_deadlock_steps,
+            deadlock_escape: c.rules_deadlock_escape,
+        }
     }
+}
+
+/// The rules' deadlock escape (see the module docs): every action allowed by
+/// the shield now, so that the sequence is among the [`crate::candidates`].
+fn deadlock_escape(t: &Trigger, f: &Facts, allowed: &[Action], rules: &Rules) -> Vec<Action> {
+    let forward_ok = allowed.contains(&Action::Forward);
+    let seq = match rules.deadlock_escape {
+        DeadlockEscape::GoalTurnForwardForward if safe_turn(t, f.goal_side) != Action::Stop => {
+            let turn = safe_turn(t, f.goal_side);
+            if forward_ok { vec![turn, Action::Forward, Action::Forward] } else { vec![turn, turn, turn] }
+        }
+        _ => {
+            let turn = safe_turn(t, f.more_open);
+            vec![turn, turn, if forward_ok { Action::Forward } else { turn }]
+        }
+    };
+    if rules.deadlock_steps <= 1 { seq[..1].to_vec() } else { seq }
 }
 
 /// The fallback answer to `t`, decided on its [`crate::facts`], with the
@@ -64,11 +89,7 @@ pub fn fallback_with(t: &Trigger, rules: &Rules) -> Answer {
     let speeds = rules.speeds;
     match &t.context {
         TriggerContext::HighRiskAvoidance { .. } => Answer::Action(safe_turn(t, f.more_open)),
-        TriggerContext::DeadlockResolution { .. } => {
-            let turn = safe_turn(t, f.more_open);
-            let last = if allowed.contains(&Action::Forward) { Action::Forward } else { turn };
-            Answer::Actions(if rules.deadlock_steps <= 1 { vec![turn] } else { vec![turn, turn, last] })
-        }
+        TriggerContext::DeadlockResolution { .. } => Answer::Actions(deadlock_escape(t, &f, &allowed, rules)),
         TriggerContext::NavigationOptimization { .. } => {
             if f.clear_toward_goal && allowed.contains(&Action::Forward) {
                 Answer::Action(Action::Forward)
@@ -134,6 +155,32 @@ mod tests {
         assert!(crate::candidates(&t).contains(&with(1)));
     }
 
+    #[test]
+    fn the_goal_escape_turns_once_toward_the_goal_then_drives_forward() {
+        let mut t =
+            all(Policy::QLearning).into_iter().find(|t| t.situation() == Situation::DeadlockResolution).unwrap();
+        let goal = Rules { deadlock_escape: DeadlockEscape::GoalTurnForwardForward, ..Rules::default() };
+        let with = |t: &Trigger, r: &Rules| fallback_with(t, r);
+        use Action::{Forward as F, Left as L, Right as R, Stop as S};
+        // Left more open, goal to the right (negative bearing): the default
+        // turns left twice, the goal escape turns right once.
+        t.distances_mm = [300, 900, 300];
+        t.goal_bearing_cdeg = -6000;
+        assert_eq!(fallback(&t), Answer::Actions(vec![L, L, F]));
+        assert_eq!(with(&t, &goal), Answer::Actions(vec![R, F, F]));
+        assert_eq!(with(&t, &Rules { deadlock_steps: 1, ..goal }), Answer::Actions(vec![R]));
+        // The goal's side close: the other side.
+        t.distances_mm = [300, 900, 60];
+        assert_eq!(with(&t, &goal), Answer::Actions(vec![L, F, F]));
+        // The front close: turns only.
+        t.distances_mm = [60, 900, 300];
+        assert_eq!(with(&t, &goal), Answer::Actions(vec![R, R, R]));
+        // Both sides close: as the default.
+        t.distances_mm = [300, 60, 60];
+        assert_eq!(with(&t, &goal), fallback(&t));
+        assert_eq!(fallback(&t), Answer::Actions(vec![S, S, F]));
+    }
+
     /// Every band combination of the three readings, each situation, both policies.
     fn every_banded_trigger() -> Vec<Trigger> {
         let mm = [60u16, 300, 900];
@@ -156,15 +203,31 @@ mod tests {
 
     #[test]
     fn the_fallback_never_proposes_an_action_the_shield_would_refuse() {
-        for t in every_banded_trigger() {
+        let goal = Rules { deadlock_escape: DeadlockEscape::GoalTurnForwardForward, ..Rules::default() };
+        for (t, a) in every_banded_trigger()
+            .into_iter()
+            .flat_map(|t| [(t.clone(), fallback(&t)), (t.clone(), fallback_with(&t, &goal))])
+        {
             let allowed = crate::allowed_actions(&t);
-            let a = fallback(&t);
             let actions = match &a {
                 Answer::Action(x) => vec![*x],
                 Answer::Actions(v) => v.clone(),
                 _ => continue,
             };
             assert!(actions.iter().all(|x| allowed.contains(x)), "{:?} at {:?}: {a:?}", t.situation(), t.distances_mm);
+        }
+    }
+
+    #[test]
+    fn every_deadlock_escape_is_a_valid_candidate() {
+        for t in every_banded_trigger().into_iter().filter(|t| t.situation() == Situation::DeadlockResolution) {
+            for escape in [DeadlockEscape::OpenTurnTurnForward, DeadlockEscape::GoalTurnForwardForward] {
+                for deadlock_steps in [1, 3] {
+                    let a = fallback_with(&t, &Rules { deadlock_escape: escape, deadlock_steps, ..Rules::default() });
+                    assert!(crate::candidates(&t).contains(&a), "{escape:?} at {:?}: {a:?}", t.distances_mm);
+                    assert_eq!(crate::parse(&t, &a.text()), Ok(a), "{escape:?} at {:?}", t.distances_mm);
+                }
+            }
         }
     }
 

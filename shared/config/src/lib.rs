@@ -188,6 +188,13 @@ pub struct LlmConfig {
     /// 1, the single turn, or 3, the whole sequence (two steps are not among
     /// the candidate answers the oracle and the model choose from). Default 3.
     pub rules_deadlock_steps: u8,
+    /// Which escape the rule-based advisor answers a deadlock with:
+    /// `open-turn-turn-forward` (turn toward the more open side, turn again,
+    /// then forward) or `goal-turn-forward-forward` (turn once toward the
+    /// goal's side, then forward twice). Either falls back to turns alone
+    /// when the front is close, and to the other side when the chosen one
+    /// is close. Default `open-turn-turn-forward`.
+    pub rules_deadlock_escape: DeadlockEscape,
     /// How the model answers: `score` ranks the candidate answers by the
     /// model's own probabilities at the end of the prompt (one evaluation, no
     /// generation) where the candidates' first tokens tell them apart, and
@@ -236,6 +243,19 @@ pub const DEFAULT_RULES_SPEED: [f32; 3] = [0.5, 0.7, 1.0];
 /// The default of `llm.rules_deadlock_steps`: the rules answer a deadlock
 /// with the whole turn, turn, forward sequence.
 pub const DEFAULT_RULES_DEADLOCK_STEPS: u8 = 3;
+
+/// The rule-based advisor's deadlock escape (`llm.rules_deadlock_escape`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeadlockEscape {
+    /// Turn toward the more open side, turn again, then forward (a third
+    /// turn when the front is close).
+    #[default]
+    OpenTurnTurnForward,
+    /// Turn toward the goal's side (the other side if that one is close),
+    /// then forward twice (three turns when the front is close).
+    GoalTurnForwardForward,
+}
 
 /// An `llm.min_margin` at or above this means "never the model" for that
 /// situation: the rules answer at once, the model does not run.
@@ -287,6 +307,7 @@ impl Default for LlmConfig {
             rules_delay_ms: 0,
             rules_speed: DEFAULT_RULES_SPEED,
             rules_deadlock_steps: DEFAULT_RULES_DEADLOCK_STEPS,
+            rules_deadlock_escape: DeadlockEscape::OpenTurnTurnForward,
             choice: Choice::Score,
             min_margin: std::collections::BTreeMap::new(),
             lora: String::new(),
@@ -678,6 +699,14 @@ mod tests {
         assert!(e.contains("format") || e.contains("xml"), "{e}");
         let e = Config::from_toml("[llm]\nrules_deadlock_steps = 2\n", "x.toml").unwrap_err().to_string();
         assert_eq!(e, "llm.rules_deadlock_steps: must be 1 or 3, got 2");
+    }
+
+    #[test]
+    fn the_deadlock_escape_is_read_by_its_name() {
+        let c = Config::from_toml("[llm]\nrules_deadlock_escape = \"goal-turn-forward-forward\"\n", "x.toml").unwrap();
+        assert_eq!(c.llm.rules_deadlock_escape, DeadlockEscape::GoalTurnForwardForward);
+        assert_eq!(Config::default().llm.rules_deadlock_escape, DeadlockEscape::OpenTurnTurnForward);
+        assert!(Config::from_toml("[llm]\nrules_deadlock_escape = \"goal\"\n", "x.toml").is_err());
     }
 
     #[test]
