@@ -176,6 +176,12 @@ pub struct ExperimentArgs {
     /// (`HIGH_RISK_COOLDOWN_MS`, 500).
     #[arg(long)]
     high_risk_cooldown_ms: Option<u32>,
+    /// Charge every answer at least this much simulated time, ms, in every
+    /// advised cell: the rules' answers (1–18 ms through the services) then
+    /// land on the same step in every cell, so cells whose answers agree
+    /// drive the same episodes (docs/loadgen.md). Default 0: what each took.
+    #[arg(long, default_value_t = 0)]
+    latency_floor_ms: u64,
 }
 
 fn parse_situation(name: &str) -> Result<Situation, String> {
@@ -523,6 +529,7 @@ impl Plan {
             seed: self.a.seed,
             dqn_blob,
             controller: self.a.controller(),
+            latency_floor_ms: self.a.latency_floor_ms,
             ..SimOptions::new(map.to_path_buf(), start, goal, self.svc.clone(), work_dir)
         })
     }
@@ -951,8 +958,9 @@ fn markdown(
     md
 }
 
-/// The run's setup: maps, scale, training, seed, and the situations when
-/// `--situations` restricted them.
+/// The run's setup: maps, scale, training, seed, and what the flags changed
+/// (`--situations`, `--critical-mm`, `--high-risk-cooldown-ms`,
+/// `--latency-floor-ms`).
 fn setup_md(a: &ExperimentArgs) -> String {
     let mut md = String::new();
     let names = |m: &[PathBuf]| m.iter().map(|p| stem(p)).collect::<Vec<_>>().join(", ");
@@ -981,6 +989,13 @@ fn setup_md(a: &ExperimentArgs) -> String {
         let _ = writeln!(
             md,
             "High-risk avoidance may fire again {ms} ms after its last trigger (`--high-risk-cooldown-ms`).\n"
+        );
+    }
+    if a.latency_floor_ms > 0 {
+        let _ = writeln!(
+            md,
+            "Every answer is charged at least {} ms of simulated time (`--latency-floor-ms`).\n",
+            a.latency_floor_ms
         );
     }
     md
@@ -1326,6 +1341,9 @@ mod tests {
         let map = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../maps/barn-dev/barn_1.yaml"));
         let base = plan.base(&map, ScenarioArg::Static, PathBuf::from("unused")).unwrap();
         assert_eq!(base.controller.decision.situation_enabled, want, "base");
+        assert_eq!(base.latency_floor_ms, 0, "answers charged what they took by default");
+        let floored = Plan { a: args(&["--latency-floor-ms", "20"]), ..plan };
+        assert_eq!(floored.base(&map, ScenarioArg::Static, PathBuf::from("unused")).unwrap().latency_floor_ms, 20);
         let repeated = args(&["--situations", "adaptive_speed,high_risk_avoidance,adaptive_speed"]);
         assert_eq!(repeated.enabled_situations(), [Situation::HighRiskAvoidance, Situation::AdaptiveSpeed]);
         let bad = Cli::try_parse_from(["experiment", "--situations", "speed"]).err().unwrap().to_string();
@@ -1345,6 +1363,10 @@ mod tests {
         let some =
             markdown(&args(&["--methods", "q", "--situations", "adaptive_speed"]), &cells, &[], &Curves::new(), 1.0);
         assert!(some.contains("Advice asked for only in: adaptive_speed (`--situations`)."), "{some}");
+        assert!(!all.contains("--latency-floor-ms"), "{all}");
+        let floored =
+            markdown(&args(&["--methods", "q", "--latency-floor-ms", "20"]), &cells, &[], &Curves::new(), 1.0);
+        assert!(floored.contains("charged at least 20 ms of simulated time (`--latency-floor-ms`)"), "{floored}");
         let curve = Curves::from([("q".to_string(), vec![(10.0, 0.5, 3.25)])]);
         let with_curve = markdown(&args(&["--methods", "q"]), &cells, &[], &curve, 1.0);
         assert!(with_curve.contains("| 10 | 50% / 3.2 |"), "{with_curve}");

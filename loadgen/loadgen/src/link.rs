@@ -15,6 +15,13 @@
 //! closes without an answer after `window` of wall time (the advice, if it
 //! still comes, is applied at once and counted `late`).
 //!
+//! **A latency floor** (`--latency-floor-ms`, default 0): an answer that
+//! took less than the floor is charged the floor instead, so answers that do
+//! not wait for the model (the rules' 1–18 ms through the services) land on
+//! the same simulated step in every cell and every run, and two cells whose
+//! answers have the same content drive the same episodes. What the
+//! histograms record stays the measured latency.
+//!
 //! **Anytime advice.** A provisional advice (source `rules`) answers the window
 //! and opens a second one for the same trigger and round, which the final
 //! advice answers: both are charged from the trigger (`trigger_to_advice` for
@@ -227,6 +234,7 @@ pub struct McuLink {
     max_rounds: u8,
     labels: Labels,
     realtime: bool,
+    latency_floor: Duration,
     garbage: Option<(oorandom::Rand32, f64, f64)>,
     /// Counters.
     pub stats: LinkStats,
@@ -262,6 +270,7 @@ impl McuLink {
             max_rounds: feedback.max_correction_rounds,
             labels: feedback.labels,
             realtime,
+            latency_floor: Duration::ZERO,
             garbage,
             stats: LinkStats::default(),
             decisions: Decisions::default(),
@@ -358,6 +367,13 @@ impl McuLink {
         }
     }
 
+    /// Charges every answer at least `floor` of simulated time (see the
+    /// module docs); zero, the default, charges what it took.
+    pub fn with_latency_floor(mut self, floor: Duration) -> Self {
+        self.latency_floor = floor;
+        self
+    }
+
     /// Takes in what the services sent back. `sim_us` is the current simulated time.
     pub fn poll(&mut self, sim_us: u64, lat: &mut Latencies) {
         if let Some((_, sub)) = &self.advice_bus {
@@ -388,7 +404,8 @@ impl McuLink {
                         if p.round == 0 {
                             lat.record(if p.awaiting_final { "trigger_to_final" } else { "trigger_to_advice" }, l);
                         }
-                        let due = if self.realtime { sim_us } else { p.sim_us + l.as_micros() as u64 };
+                        let charged = l.max(self.latency_floor);
+                        let due = if self.realtime { sim_us } else { p.sim_us + charged.as_micros() as u64 };
                         if provisional && !p.awaiting_final {
                             self.pending.push(Pending { awaiting_final: true, ..p });
                         }
@@ -542,5 +559,22 @@ mod tests {
         assert!((250_000..350_000).contains(&(due[1] - t0)), "final due {} µs after", due[1] - t0);
         assert_eq!((link.stats.rules, link.stats.llm, link.stats.late, link.stats.unanswered), (1, 1, 0, 0));
         assert!(!link.waiting());
+    }
+
+    #[test]
+    fn an_answer_faster_than_the_floor_is_charged_the_floor_and_a_slower_one_what_it_took() {
+        let pty = hybridnav_harness::Pty::new().unwrap();
+        let pi = fake_pi(pty.path().to_string(), vec![0, 250]);
+        let fb = FeedbackConfig::default();
+        let mut link = McuLink::new(Link::open(&pty).unwrap(), Duration::from_secs(2), &fb, false, 0.0, 1)
+            .with_latency_floor(Duration::from_millis(100));
+        let t0 = 2_000_000;
+        link.send(&trigger_frame(), t0).unwrap();
+        let due = run_until(&mut link, t0, 2);
+        pi.join().unwrap();
+        assert_eq!(due.len(), 2);
+        assert_eq!(due[0] - t0, 100_000, "the provisional answer is charged exactly the floor");
+        assert!((250_000..350_000).contains(&(due[1] - t0)), "final due {} µs after", due[1] - t0);
+        assert_eq!((link.stats.late, link.stats.unanswered), (0, 0));
     }
 }

@@ -163,6 +163,10 @@ struct SimArgs {
     /// Run at wall-clock speed (demos, soak).
     #[arg(long)]
     realtime: bool,
+    /// Charge every answer at least this much simulated time, ms (not with
+    /// --realtime). Default 0: what each answer took.
+    #[arg(long, default_value_t = 0)]
+    latency_floor_ms: u64,
     /// Serial device whose other end runs the services; default: start them on a pty.
     #[arg(long)]
     port: Option<String>,
@@ -332,6 +336,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
         train_episodes: a.train_episodes,
         seed: a.seed,
         realtime: a.realtime,
+        latency_floor_ms: a.latency_floor_ms,
         port: a.port.clone(),
         record: a.record.clone(),
         viz: a.viz.clone(),

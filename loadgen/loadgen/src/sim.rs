@@ -115,6 +115,9 @@ pub struct SimOptions {
     pub seed: u64,
     /// Wall-clock speed.
     pub realtime: bool,
+    /// Every answer is charged at least this much simulated time, ms
+    /// (`McuLink::with_latency_floor`). Default 0: what it took.
+    pub latency_floor_ms: u64,
     /// A serial device whose other end runs the services (instead of starting them).
     pub port: Option<String>,
     /// Capture file.
@@ -160,6 +163,7 @@ impl SimOptions {
             train_episodes: 0,
             seed: 1,
             realtime: false,
+            latency_floor_ms: 0,
             port: None,
             record: None,
             viz: None,
@@ -401,7 +405,8 @@ fn start_services(o: &SimOptions) -> anyhow::Result<Services> {
             (Link::open(&pty)?, Some((set, pty)))
         }
     };
-    let mut link = McuLink::new(link, window, &o.service_config.feedback, o.realtime, o.inject_garbage, o.seed);
+    let mut link = McuLink::new(link, window, &o.service_config.feedback, o.realtime, o.inject_garbage, o.seed)
+        .with_latency_floor(Duration::from_millis(o.latency_floor_ms));
     link.decisions.set_rules(hybridnav_advice::Rules::from(&o.service_config.llm));
     if let Some((set, _)) = &started {
         link.follow_advice(&set.config.bus)?;
