@@ -178,8 +178,9 @@ pub struct ExperimentArgs {
     high_risk_cooldown_ms: Option<u32>,
     /// Charge every answer at least this much simulated time, ms, in every
     /// advised cell: the rules' answers (1–18 ms through the services) then
-    /// land on the same step in every cell, so cells whose answers agree
-    /// drive the same episodes (docs/loadgen.md). Default 0: what each took.
+    /// land on the same step in every cell, and cells differ only where their
+    /// answers differ in content or take longer (docs/loadgen.md). Default 0:
+    /// what each took.
     #[arg(long, default_value_t = 0)]
     latency_floor_ms: u64,
 }

@@ -18,9 +18,9 @@
 //! **A latency floor** (`--latency-floor-ms`, default 0): an answer that
 //! took less than the floor is charged the floor instead, so answers that do
 //! not wait for the model (the rules' 1–18 ms through the services) land on
-//! the same simulated step in every cell and every run, and two cells whose
-//! answers have the same content drive the same episodes. What the
-//! histograms record stays the measured latency.
+//! the same simulated step in every cell and every run, and two cells differ
+//! only where their answers differ in content or take longer than the floor
+//! (a model's). What the histograms record stays the measured latency.
 //!
 //! **Anytime advice.** A provisional advice (source `rules`) answers the window
 //! and opens a second one for the same trigger and round, which the final

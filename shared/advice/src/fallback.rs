@@ -63,9 +63,10 @@ impl From<&hybridnav_config::LlmConfig> for Rules {
 /// the shield now, so that the sequence is among the [`crate::candidates`].
 fn deadlock_escape(t: &Trigger, f: &Facts, allowed: &[Action], rules: &Rules) -> Vec<Action> {
     let forward_ok = allowed.contains(&Action::Forward);
+    let goal_turn = safe_turn(t, f.goal_side);
     let seq = match rules.deadlock_escape {
-        DeadlockEscape::GoalTurnForwardForward if safe_turn(t, f.goal_side) != Action::Stop => {
-            let turn = safe_turn(t, f.goal_side);
+        DeadlockEscape::GoalTurnForwardForward if goal_turn != Action::Stop => {
+            let turn = goal_turn;
             if forward_ok { vec![turn, Action::Forward, Action::Forward] } else { vec![turn, turn, turn] }
         }
         _ => {
