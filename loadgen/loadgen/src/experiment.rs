@@ -177,7 +177,7 @@ pub struct ExperimentArgs {
     #[arg(long)]
     high_risk_cooldown_ms: Option<u32>,
     /// Charge every answer at least this much simulated time, ms, in every
-    /// advised cell: the rules' answers (1–18 ms through the services) then
+    /// advised cell: the rules' answers (~1 ms through the services) then
     /// land on the same step in every cell, and cells differ only where their
     /// answers differ in content or take longer (docs/loadgen.md). Default 0:
     /// what each took.

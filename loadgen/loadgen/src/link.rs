@@ -17,7 +17,7 @@
 //!
 //! **A latency floor** (`--latency-floor-ms`, default 0): an answer that
 //! took less than the floor is charged the floor instead, so answers that do
-//! not wait for the model (the rules' 1–18 ms through the services) land on
+//! not wait for the model (the rules' ~1 ms through the services) land on
 //! the same simulated step in every cell and every run, and two cells differ
 //! only where their answers differ in content or take longer than the floor
 //! (a model's). What the histograms record stays the measured latency.
