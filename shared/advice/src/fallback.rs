@@ -63,13 +63,14 @@ impl From<&hybridnav_config::LlmConfig> for Rules {
 /// the shield now, so that the sequence is among the [`crate::candidates`].
 fn deadlock_escape(t: &Trigger, f: &Facts, allowed: &[Action], rules: &Rules) -> Vec<Action> {
     let forward_ok = allowed.contains(&Action::Forward);
-    let goal_turn = safe_turn(t, f.goal_side);
-    let seq = match rules.deadlock_escape {
-        DeadlockEscape::GoalTurnForwardForward if goal_turn != Action::Stop => {
-            let turn = goal_turn;
-            if forward_ok { vec![turn, Action::Forward, Action::Forward] } else { vec![turn, turn, turn] }
-        }
-        _ => {
+    // The goal escape's turn, unless both sides are close (then as the default).
+    let goal_turn = (rules.deadlock_escape == DeadlockEscape::GoalTurnForwardForward)
+        .then(|| safe_turn(t, f.goal_side))
+        .filter(|a| *a != Action::Stop);
+    let seq = match goal_turn {
+        Some(turn) if forward_ok => vec![turn, Action::Forward, Action::Forward],
+        Some(turn) => vec![turn, turn, turn],
+        None => {
             let turn = safe_turn(t, f.more_open);
             vec![turn, turn, if forward_ok { Action::Forward } else { turn }]
         }
@@ -161,24 +162,23 @@ mod tests {
         let mut t =
             all(Policy::QLearning).into_iter().find(|t| t.situation() == Situation::DeadlockResolution).unwrap();
         let goal = Rules { deadlock_escape: DeadlockEscape::GoalTurnForwardForward, ..Rules::default() };
-        let with = |t: &Trigger, r: &Rules| fallback_with(t, r);
         use Action::{Forward as F, Left as L, Right as R, Stop as S};
         // Left more open, goal to the right (negative bearing): the default
         // turns left twice, the goal escape turns right once.
         t.distances_mm = [300, 900, 300];
         t.goal_bearing_cdeg = -6000;
         assert_eq!(fallback(&t), Answer::Actions(vec![L, L, F]));
-        assert_eq!(with(&t, &goal), Answer::Actions(vec![R, F, F]));
-        assert_eq!(with(&t, &Rules { deadlock_steps: 1, ..goal }), Answer::Actions(vec![R]));
+        assert_eq!(fallback_with(&t, &goal), Answer::Actions(vec![R, F, F]));
+        assert_eq!(fallback_with(&t, &Rules { deadlock_steps: 1, ..goal }), Answer::Actions(vec![R]));
         // The goal's side close: the other side.
         t.distances_mm = [300, 900, 60];
-        assert_eq!(with(&t, &goal), Answer::Actions(vec![L, F, F]));
+        assert_eq!(fallback_with(&t, &goal), Answer::Actions(vec![L, F, F]));
         // The front close: turns only.
         t.distances_mm = [60, 900, 300];
-        assert_eq!(with(&t, &goal), Answer::Actions(vec![R, R, R]));
+        assert_eq!(fallback_with(&t, &goal), Answer::Actions(vec![R, R, R]));
         // Both sides close: as the default.
         t.distances_mm = [300, 60, 60];
-        assert_eq!(with(&t, &goal), fallback(&t));
+        assert_eq!(fallback_with(&t, &goal), fallback(&t));
         assert_eq!(fallback(&t), Answer::Actions(vec![S, S, F]));
     }
 
