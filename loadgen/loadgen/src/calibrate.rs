@@ -16,7 +16,13 @@
 //! * fewer than `min_kept` labelled decisions (none included: every situation
 //!   the cell may ask in gets a row): no threshold — too little to judge
 //!   either way, so the configured `llm.min_margin` (the prior; without one,
-//!   the model answers) stays.
+//!   the model answers) stays;
+//! * except where the model was too slow to be judged: too few labels, but
+//!   in a situation that waits for the model (not `llm.anytime`) it missed
+//!   its deadline at least `min_kept` times and more often than it answered
+//!   in time. There every miss held the rules' answer back until the
+//!   deadline, a measured cost, while its few answers in time say nothing
+//!   yet: θ = [`MARGIN_NEVER`] ([`too_slow`]).
 //!
 //! The thresholds become `llm.min_margin` for the measured runs of the same
 //! cell; the table of how often the model overrode the rules and how often
@@ -48,6 +54,26 @@ pub struct Calibration {
     pub kept: usize,
     /// Their total gain.
     pub kept_gain: f32,
+    /// Decisions where the model was asked and answered in time.
+    pub in_time: usize,
+    /// Decisions where the model was asked and its deadline passed first
+    /// (fallback `deadline` or `expired`).
+    pub late: usize,
+    /// The threshold is [`MARGIN_NEVER`] because the model was too slow to
+    /// be judged ([`too_slow`]), not because its answers lost.
+    pub too_slow: bool,
+}
+
+impl Calibration {
+    /// The threshold in the results' words ([`threshold_words`]), with the
+    /// misses when the model was too slow to be judged.
+    pub fn threshold_words(&self) -> String {
+        if self.too_slow {
+            format!("never (late {} of {})", self.late, self.late + self.in_time)
+        } else {
+            threshold_words(self.threshold)
+        }
+    }
 }
 
 /// The fewest labelled decisions a situation's calibration decides on (the
@@ -72,13 +98,42 @@ pub fn clearly_gains(gains: &[f32]) -> bool {
     mean > (var / n as f32).sqrt()
 }
 
+/// Whether a situation with fewer than `min_kept` labelled decisions is
+/// still decided for the rules: one that waits for the model (`anytime`
+/// false: no provisional rules answer) where the model missed its deadline
+/// `late` times, at least `min_kept` and more than it answered in time
+/// (`in_time`). Each miss cost the robot the deadline (~0.8 s in the
+/// experiment's runs) before the rules' answer came, and too few answers in
+/// time leave the situation at its prior for ever: it is asked every time
+/// and misses again. In the calibration files of runs 10–16 and seeds 2–5 of
+/// docs/experiment.md the model met its deadline on 10 of 84 Q-table
+/// requests; with anytime advice a miss costs nothing (the rules already
+/// answered), so anytime situations keep their prior.
+pub fn too_slow(anytime: bool, late: usize, in_time: usize, min_kept: usize) -> bool {
+    !anytime && late >= min_kept && late > in_time
+}
+
 /// Calibrates every situation in `situations` (the ones the cell may ask
-/// in) and every other that has labelled decisions.
-pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situation]) -> Vec<Calibration> {
+/// in) and every other that has labelled decisions or requests to the
+/// model; `anytime` names the
+/// situations answered anytime (`llm.anytime`).
+pub fn calibrate(
+    records: &[DecisionRecord],
+    min_kept: usize,
+    situations: &[Situation],
+    anytime: &[String],
+) -> Vec<Calibration> {
     let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> =
         situations.iter().map(|s| (s.name().to_string(), Vec::new())).collect();
     let mut overrides: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    let mut asked: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     for r in records {
+        let late = matches!(r.fallback_reason.as_deref(), Some("deadline" | "expired"));
+        if late || r.model_advice.is_some() {
+            let a = asked.entry(r.situation.clone()).or_default();
+            a.0 += usize::from(r.model_advice.is_some());
+            a.1 += usize::from(late);
+        }
         let (Some(rules), Some(model)) = (r.regrets().0, r.regrets().1) else { continue };
         let gain = rules - model;
         by.entry(r.situation.clone()).or_default().push((r.model_margin, gain));
@@ -88,11 +143,18 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situ
             o.1 += usize::from(gain > 0.0);
         }
     }
+    for situation in asked.keys() {
+        by.entry(situation.clone()).or_default();
+    }
     by.into_iter()
         .map(|(situation, mut rows)| {
             let n = rows.len();
             let total: f32 = rows.iter().map(|r| r.1).sum();
-            let (threshold, kept, kept_gain) = if n < min_kept {
+            let (in_time, late) = asked.get(&situation).copied().unwrap_or((0, 0));
+            let too_slow = n < min_kept && too_slow(anytime.contains(&situation), late, in_time, min_kept);
+            let (threshold, kept, kept_gain) = if too_slow {
+                (Some(MARGIN_NEVER), 0, 0.0)
+            } else if n < min_kept {
                 (None, 0, 0.0)
             } else if rows.iter().all(|r| r.0.is_some()) {
                 rows.sort_by(|a, b| b.0.unwrap_or(0.0).total_cmp(&a.0.unwrap_or(0.0)));
@@ -122,6 +184,9 @@ pub fn calibrate(records: &[DecisionRecord], min_kept: usize, situations: &[Situ
                 threshold,
                 kept,
                 kept_gain,
+                in_time,
+                late,
+                too_slow,
             }
         })
         .collect()
@@ -139,7 +204,7 @@ pub fn apply(cal: &[Calibration], min_margin: &mut BTreeMap<String, f32>) {
 
 /// A calibrated threshold in the results' words: "never" (the rules always),
 /// the margin, or "too few labels" (the configured `llm.min_margin` stays).
-pub fn threshold_words(threshold: Option<f32>) -> String {
+fn threshold_words(threshold: Option<f32>) -> String {
     match threshold {
         None => "too few labels".to_string(),
         Some(t) if t >= hybridnav_config::MARGIN_NEVER => "never".to_string(),
@@ -194,15 +259,15 @@ mod tests {
             rec(Some(0.5), 0.0, -4.0),
             rec(Some(0.2), 1.0, 1.0),
         ];
-        let c = &calibrate(&rs, 1, &[])[0];
+        let c = &calibrate(&rs, 1, &[], &[])[0];
         assert_eq!((c.threshold, c.kept, c.overrides, c.overrides_helped), (Some(2.5), 2, 3, 2));
         assert!((c.kept_gain - 3.0).abs() < 1e-6);
         // Overrides that never helped: the rules always answer.
         let rs = vec![rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
-        assert_eq!(calibrate(&rs, 1, &[])[0].threshold, Some(MARGIN_NEVER));
+        assert_eq!(calibrate(&rs, 1, &[], &[])[0].threshold, Some(MARGIN_NEVER));
         // Generated answers (no margin): all or nothing by their gain.
-        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.0, 0.8)], 1, &[])[0].threshold, Some(0.0));
-        assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1, &[])[0].threshold, Some(MARGIN_NEVER));
+        assert_eq!(calibrate(&[rec(None, 0.0, 1.0), rec(None, 0.0, 0.8)], 1, &[], &[])[0].threshold, Some(0.0));
+        assert_eq!(calibrate(&[rec(None, 1.0, 0.0)], 1, &[], &[])[0].threshold, Some(MARGIN_NEVER));
     }
 
     /// A threshold whose kept decisions gained in total but within their own
@@ -219,17 +284,17 @@ mod tests {
             rec(Some(2.6), 0.0, 0.0),
             rec(Some(0.5), 3.0, 0.0),
         ];
-        let c = &calibrate(&noisy, 5, &[])[0];
+        let c = &calibrate(&noisy, 5, &[], &[])[0];
         assert_eq!((c.threshold, c.kept), (Some(MARGIN_NEVER), 0), "{c:?}");
         // The same total, from steady gains, is kept — judged on the kept
         // decisions, not on the unsure loser below them.
         let mut steady: Vec<_> = [3.0, 2.9, 2.8, 2.7, 2.6].iter().map(|m| rec(Some(*m), 0.0, 0.05)).collect();
         steady.push(rec(Some(0.1), 3.0, 0.0));
-        let c = &calibrate(&steady, 5, &[])[0];
+        let c = &calibrate(&steady, 5, &[], &[])[0];
         assert_eq!((c.threshold, c.kept), (Some(2.6), 5), "{c:?}");
         // Generated answers: the same rule for all or nothing.
         let generated: Vec<_> = [2.0, 2.0, -2.0, -1.75, 0.0].iter().map(|g| rec(None, 0.0, *g)).collect();
-        assert_eq!(calibrate(&generated, 5, &[])[0].threshold, Some(MARGIN_NEVER));
+        assert_eq!(calibrate(&generated, 5, &[], &[])[0].threshold, Some(MARGIN_NEVER));
         assert!(!clearly_gains(&[1.0]), "one decision is no evidence");
         assert!(clearly_gains(&[1.0, 1.1, 0.9]));
     }
@@ -241,11 +306,11 @@ mod tests {
     fn too_few_labels_leave_the_configured_margin() {
         let gained = [rec(None, 0.0, 1.0), rec(None, 0.0, 2.0)];
         let lost = [rec(Some(3.0), 1.0, 0.0), rec(Some(1.0), 2.0, -1.0)];
-        assert_eq!(calibrate(&gained, 2, &[])[0].threshold, Some(0.0));
-        assert_eq!(calibrate(&lost, 2, &[])[0].threshold, Some(MARGIN_NEVER));
-        assert_eq!(calibrate(&gained, 3, &[])[0].threshold, None);
-        assert_eq!(calibrate(&lost, 3, &[])[0].threshold, None);
-        let cal = calibrate(&gained, 2, &[Situation::DeadlockResolution, Situation::HighRiskAvoidance]);
+        assert_eq!(calibrate(&gained, 2, &[], &[])[0].threshold, Some(0.0));
+        assert_eq!(calibrate(&lost, 2, &[], &[])[0].threshold, Some(MARGIN_NEVER));
+        assert_eq!(calibrate(&gained, 3, &[], &[])[0].threshold, None);
+        assert_eq!(calibrate(&lost, 3, &[], &[])[0].threshold, None);
+        let cal = calibrate(&gained, 2, &[Situation::DeadlockResolution, Situation::HighRiskAvoidance], &[]);
         let rows: Vec<(&str, usize, Option<f32>)> =
             cal.iter().map(|c| (c.situation.as_str(), c.decisions, c.threshold)).collect();
         assert_eq!(rows, [("deadlock_resolution", 0, None), ("high_risk_avoidance", 2, Some(0.0))]);
@@ -260,5 +325,53 @@ mod tests {
         let mut empty = BTreeMap::new();
         apply(&cal, &mut empty);
         assert_eq!(empty.keys().collect::<Vec<_>>(), ["high_risk_avoidance"], "no prior: the model answers");
+    }
+
+    /// A request the model answered too late: the deadline passed first.
+    fn late(situation: &str, reason: &str) -> DecisionRecord {
+        let mut r = rec(None, 0.0, 0.0);
+        (r.situation, r.model_advice, r.fallback_reason) = (situation.into(), None, Some(reason.into()));
+        r
+    }
+
+    /// A situation that waits for the model, where the model missed its
+    /// deadline on most requests, is decided for the rules even with too few
+    /// labels: each miss held the rules' answer back. With anytime advice,
+    /// or with too few misses, or as many answers in time, the prior stays.
+    #[test]
+    fn a_model_too_slow_to_be_judged_gives_way_where_the_robot_waits_for_it() {
+        let q = "q_table_enhancement";
+        let mut rs: Vec<_> = (0..4).map(|_| late(q, "deadline")).collect();
+        rs.push(late(q, "expired"));
+        let mut in_time = rec(None, 0.0, 1.0);
+        in_time.situation = q.into();
+        rs.push(in_time.clone());
+        let c = &calibrate(&rs, 5, &[], &[])[0];
+        assert_eq!((c.decisions, c.in_time, c.late, c.too_slow), (1, 1, 5, true), "{c:?}");
+        assert_eq!(c.threshold, Some(MARGIN_NEVER));
+        assert_eq!(c.threshold_words(), "never (late 5 of 6)");
+        let mut m = BTreeMap::new();
+        apply(&calibrate(&rs, 5, &[], &[]), &mut m);
+        assert_eq!(m.get(q), Some(&MARGIN_NEVER));
+        // Anytime: the rules answered at once, the misses cost nothing.
+        let c = &calibrate(&rs, 5, &[], &[q.to_string()])[0];
+        assert_eq!((c.threshold, c.too_slow, c.threshold_words().as_str()), (None, false, "too few labels"));
+        // Four misses are too few; five misses against five in time are not most.
+        assert_eq!(calibrate(&rs[1..], 5, &[], &[])[0].threshold, None);
+        let mut even = rs.clone();
+        even.extend((0..4).map(|_| {
+            let mut r = in_time.clone();
+            r.oracle = None;
+            r
+        }));
+        let c = &calibrate(&even, 5, &[], &[])[0];
+        assert_eq!((c.in_time, c.late, c.threshold), (5, 5, None), "{c:?}");
+        // Misses alone, no label at all and the situation not listed: a row.
+        let c = &calibrate(&rs[..5], 5, &[], &[])[0];
+        assert_eq!((c.situation.as_str(), c.decisions, c.too_slow), (q, 0, true), "{c:?}");
+        // Other fallbacks (the margin, no model) are not misses.
+        let margin: Vec<_> = (0..6).map(|_| late(q, "margin")).collect();
+        let c = &calibrate(&margin, 5, &[Situation::QTableEnhancement], &[])[0];
+        assert_eq!((c.late, c.threshold), (0, None), "{c:?}");
     }
 }

@@ -631,7 +631,8 @@ impl Plan {
         self.say(format!("{cell}: calibrating, {n} episodes per training map"));
         let (decisions, _) = self.training_runs(v, scenario, trained, work, n, 2500, true)?;
         write_jsonl(&self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))), &decisions)?;
-        let cal = calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations());
+        let cal =
+            calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations(), &v.service.llm.anytime);
         crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
         self.calibrations.insert(cell.to_string(), cal);
         Ok(())
@@ -1146,7 +1147,7 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
     for (cell, rows) in cal {
         for c in rows {
-            let th = crate::calibrate::threshold_words(c.threshold);
+            let th = c.threshold_words();
             let _ = writeln!(
                 md,
                 "| {cell} | {} | {} | {} | {} | {:+.2} | {th} | {} | {:+.2} |",
@@ -1157,7 +1158,9 @@ fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
     let _ = writeln!(
         md,
         "\n\"too few labels\": fewer than {} labelled decisions, so the configured `llm.min_margin` \
-         stays (without one, the model answers).",
+         stays (without one, the model answers). \"never (late a of b)\": too few labels, but the \
+         model missed its deadline in a of the b requests it was asked, in a situation that waits \
+         for it (not `llm.anytime`), so the rules answer.",
         crate::calibrate::MIN_KEPT
     );
     md

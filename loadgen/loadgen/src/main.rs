@@ -103,8 +103,9 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
         println!(
             "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
         );
-        for c in calibrate::calibrate(&records, calibrate::MIN_KEPT, &[]) {
-            let th = calibrate::threshold_words(c.threshold);
+        let anytime = hybridnav_config::LlmConfig::default().anytime;
+        for c in calibrate::calibrate(&records, calibrate::MIN_KEPT, &[], &anytime) {
+            let th = c.threshold_words();
             println!(
                 "| {} | {} | {} | {} | {:+.2} | {th} | {} |",
                 c.situation, c.decisions, c.overrides, c.overrides_helped, c.mean_gain, c.kept

@@ -239,7 +239,7 @@ pub fn decide(
         return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::NoModel));
     };
     if cfg.margin_for(t.situation()).is_some_and(|m| m >= hybridnav_config::MARGIN_NEVER) {
-        // Calibrated: the model never beat the rules here.
+        // Calibrated: the model never beat the rules here, or was too slow to judge.
         return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::Margin));
     }
     let source = if round == 0 { AdviceSource::Llm } else { AdviceSource::Correction };
