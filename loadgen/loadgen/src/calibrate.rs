@@ -65,8 +65,9 @@ pub struct Calibration {
 }
 
 impl Calibration {
-    /// The threshold in the results' words ([`threshold_words`]), with the
-    /// misses when the model was too slow to be judged.
+    /// The threshold in the results' words: "never" (the rules always), the
+    /// margin, "too few labels" (the configured `llm.min_margin` stays), or
+    /// "never (late a of b)" when the model was too slow to be judged.
     pub fn threshold_words(&self) -> String {
         if self.too_slow {
             format!("never (late {} of {})", self.late, self.late + self.in_time)
@@ -108,15 +109,16 @@ pub fn clearly_gains(gains: &[f32]) -> bool {
 /// and misses again. In the calibration files of runs 10–16 and seeds 2–5 of
 /// docs/experiment.md the model met its deadline on 10 of 84 Q-table
 /// requests; with anytime advice a miss costs nothing (the rules already
-/// answered), so anytime situations keep their prior.
+/// answered), so anytime situations keep their prior. The wait is real, but
+/// in two controlled pairs of 50 episodes removing it moved success by +4
+/// and −4 points (docs/experiment.md, *A model too slow to be judged*).
 pub fn too_slow(anytime: bool, late: usize, in_time: usize, min_kept: usize) -> bool {
     !anytime && late >= min_kept && late > in_time
 }
 
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions or requests to the
-/// model; `anytime` names the
-/// situations answered anytime (`llm.anytime`).
+/// model; `anytime` names the situations answered anytime (`llm.anytime`).
 pub fn calibrate(
     records: &[DecisionRecord],
     min_kept: usize,
@@ -151,8 +153,8 @@ pub fn calibrate(
             let n = rows.len();
             let total: f32 = rows.iter().map(|r| r.1).sum();
             let (in_time, late) = asked.get(&situation).copied().unwrap_or((0, 0));
-            let too_slow = n < min_kept && too_slow(anytime.contains(&situation), late, in_time, min_kept);
-            let (threshold, kept, kept_gain) = if too_slow {
+            let slow = n < min_kept && too_slow(anytime.contains(&situation), late, in_time, min_kept);
+            let (threshold, kept, kept_gain) = if slow {
                 (Some(MARGIN_NEVER), 0, 0.0)
             } else if n < min_kept {
                 (None, 0, 0.0)
@@ -186,7 +188,7 @@ pub fn calibrate(
                 kept_gain,
                 in_time,
                 late,
-                too_slow,
+                too_slow: slow,
             }
         })
         .collect()
