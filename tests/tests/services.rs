@@ -139,6 +139,36 @@ fn every_situation_gets_a_prompt_request_and_a_valid_advice_frame_from_the_model
 }
 
 #[test]
+fn a_situation_calibrated_to_the_rules_is_answered_while_the_model_works_on_another() {
+    let _x = exclusive();
+    let mut cfg = base_config();
+    cfg.prompt.deadline_ms = 5_000;
+    cfg.llm.min_margin.insert("adaptive_speed".into(), hybridnav_config::MARGIN_NEVER);
+    let mut rig = Rig::start(cfg, "never-waits", true);
+    rig.mcu.send(&hello());
+    let sample = |s: Situation, id: u32| {
+        let mut t = samples::all(Policy::QLearning).into_iter().find(|t| t.situation() == s).unwrap();
+        t.id = id;
+        Message::Trigger(t)
+    };
+    // The model takes the Q-table request first; the speed request comes
+    // right behind it and, calibrated to the rules, must not wait for it.
+    rig.mcu.send(&sample(Situation::QTableEnhancement, 900));
+    rig.mcu.send(&sample(Situation::AdaptiveSpeed, 901));
+    let mut got = Vec::new();
+    while got.len() < 2 {
+        let (_, a, _) = rig.mcu.final_advice(Duration::from_secs(8)).unwrap_or_else(|| {
+            panic!("only {got:?} came\n{}", rig.services.log());
+        });
+        got.push((a.trigger_id, a.source));
+    }
+    assert_eq!(got, [(901, AdviceSource::Fallback), (900, AdviceSource::Llm)], "{}", rig.services.log());
+    let mut m = Monitor::new(&rig.services.config, "e2e-never-waits-mon").unwrap();
+    assert!(m.wait_for("llm-worker", Duration::from_secs(3), |c| c.get("llm") == Some(&1)).unwrap());
+    assert_eq!(m.counters("llm-worker")["fb_margin"], 1);
+}
+
+#[test]
 fn a_tiny_deadline_is_answered_by_the_fallback() {
     let _x = exclusive();
     let mut cfg = base_config();

@@ -248,6 +248,7 @@ mod tests {
             }),
             model_margin: margin,
             fallback_reason: None,
+            worker_us: None,
             trigger: None,
         }
     }

@@ -81,6 +81,11 @@ pub struct DecisionRecord {
     pub model_margin: Option<f32>,
     /// Why the fallback gave the final answer, if it did (`deadline`, `margin`, …).
     pub fallback_reason: Option<String>,
+    /// How long the final answer took in the llm-worker, from the request's
+    /// arrival to its publication, µs (the advice's `queue_us`: the wait in
+    /// the queue plus the model's time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker_us: Option<u32>,
     /// The trigger itself (written so that its prompt can be rebuilt
     /// offline: `hybridnav-lora` distils these records).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -278,6 +283,7 @@ impl Decisions {
             oracle: None,
             model_margin: None,
             fallback_reason: None,
+            worker_us: None,
             trigger: Some(t.clone()),
         });
     }
@@ -319,7 +325,7 @@ impl Decisions {
     }
 
     /// What the advice topic says of an advice: the model's margin, the
-    /// fallback's reason (final answers only).
+    /// fallback's reason, the time it took in the worker (final answers only).
     pub fn bus_advice(&mut self, a: &hybridnav_bus::BusAdvice) {
         if a.source == AdviceSource::Rules as u8 {
             return;
@@ -329,6 +335,7 @@ impl Decisions {
             r.model_margin = a.margin.is_finite().then_some(a.margin);
             let reason = a.fallback_reason();
             r.fallback_reason = (reason != hybridnav_bus::FallbackReason::None).then(|| reason.name().to_string());
+            r.worker_us = Some(a.queue_us);
         }
     }
 

@@ -11,7 +11,9 @@
 //!   (missing/corrupt file or `llm.fallback_only`), invalid answer, model error.
 //!
 //! Requests are served by priority (HighRiskAvoidance first) from a queue; one
-//! inference thread runs the model, the main thread serves the bus. While the
+//! inference thread runs the model, the main thread serves the bus. A request
+//! of a situation calibrated to "never the model" skips the queue: the main
+//! thread answers it with the rules as it arrives (`llm.never_waits`). While the
 //! queue is empty the inference thread warms the KV cache of every prompt
 //! prefix, so that requests evaluate only their tail.
 //!
@@ -205,6 +207,11 @@ fn advice_ids() -> Arc<AtomicU64> {
     Arc::new(AtomicU64::new(u64::from(seed) + 1))
 }
 
+/// The next advice id.
+fn next_id(ids: &AtomicU64) -> u32 {
+    ids.fetch_add(1, Ordering::Relaxed) as u32
+}
+
 fn publish(p: &mut Publisher<topic::Advice>, job: &Job, d: &Decision, stats: &Stats) {
     let situation = Situation::from_index(usize::from(job.req.header.trigger.situation))
         .unwrap_or(Situation::NavigationOptimization);
@@ -283,7 +290,7 @@ fn inference(
             }
             continue;
         };
-        let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+        let id = next_id(&ids);
         if engine.is_none() && !rules_delay.is_zero() {
             // The rules at the model's latency (llm.rules_delay_ms): an ablation.
             if let Some(left) = (job.received + rules_delay).checked_duration_since(Instant::now()) {
@@ -360,11 +367,11 @@ fn run(cfg: Config) -> anyhow::Result<()> {
             warn!(error = ?e, "waitset");
         }
         if let Some(job) = queue.take_overdue(margin) {
-            let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+            let id = next_id(&ids);
             answer(&mut advice, &job, worker::overdue(&job.req, &cfg.llm, id), &stats);
         }
         for job in queue.take_expired(margin) {
-            let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+            let id = next_id(&ids);
             answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
         }
         match prompts.drain() {
@@ -375,13 +382,21 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                     seq += 1;
                     if worker::deadline_of(&job.req, margin).is_none() {
                         // Already too late: the fallback answers now, the queue never sees it.
-                        let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+                        let id = next_id(&ids);
                         answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
+                        continue;
+                    }
+                    if stats.model_state.load(Ordering::Relaxed) == 1
+                        && let Some(d) = worker::calibrated_away(&job.req, &cfg.llm, next_id(&ids))
+                    {
+                        // The rules answer this situation anyway (llm.never_waits): now, not
+                        // after the model's work on another request.
+                        answer(&mut advice, &job, Some(d), &stats);
                         continue;
                     }
                     if anytime(&cfg.llm, &job.req) {
                         // The rules answer now; the model's answer follows as the final one.
-                        let id = ids.fetch_add(1, Ordering::Relaxed) as u32;
+                        let id = next_id(&ids);
                         if let Some(d) = worker::provisional(&job.req, &cfg.llm, id) {
                             publish(&mut advice, &job, &d, &stats);
                             if cfg.llm.final_within_ttl {

@@ -215,6 +215,17 @@ pub fn provisional(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Opti
     Some(rules_decision(&t, cfg, req.header.round, advice_id, FallbackReason::Anytime, AdviceSource::Rules))
 }
 
+/// The rules' answer (reason `margin`) to a request of a situation calibrated
+/// to "never the model", for the bus thread to publish as the request arrives
+/// (`llm.never_waits`): `decide` would give the same answer, but only once
+/// the request reached the head of the queue. `None` for any other request —
+/// another situation, `never_waits` off, or a trigger that does not decode.
+pub fn calibrated_away(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Option<Decision> {
+    let t = Trigger::try_from(&req.header.trigger).ok()?;
+    (cfg.never_waits && cfg.never_model(t.situation()))
+        .then(|| fallback_decision(&t, cfg, req.header.round, advice_id, FallbackReason::Margin))
+}
+
 /// The deadline of a request as an `Instant`, `margin` earlier; `None` if passed.
 pub fn deadline_of(req: &PromptRequest, margin: Duration) -> Option<Instant> {
     let d = req.header.deadline_ns.checked_sub(margin.as_nanos() as u64)?;
@@ -238,7 +249,7 @@ pub fn decide(
     let Some(engine) = engine else {
         return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::NoModel));
     };
-    if cfg.margin_for(t.situation()).is_some_and(|m| m >= hybridnav_config::MARGIN_NEVER) {
+    if cfg.never_model(t.situation()) {
         // Calibrated: the model never beat the rules here, or was too slow to judge.
         return Some(fallback_decision(&t, cfg, round, advice_id, FallbackReason::Margin));
     }
@@ -476,6 +487,27 @@ mod tests {
         };
         let d = decide(Some(&mut e), &req, &c, 5).unwrap();
         assert_eq!((d.advice.actions.as_slice(), d.margin, e.calls), (&[Action::Stop][..], None, 1));
+    }
+
+    #[test]
+    fn a_situation_calibrated_to_never_is_answered_by_the_rules_without_the_queue() {
+        let mut c = cfg(0);
+        c.min_margin.insert("adaptive_speed".into(), hybridnav_config::MARGIN_NEVER);
+        let req = request(Situation::AdaptiveSpeed, 0, 500);
+        let at_once = calibrated_away(&req, &c, 7).unwrap();
+        assert_eq!((at_once.reason, at_once.advice.source), (FallbackReason::Margin, AdviceSource::Fallback));
+        // The same answer as the queue's, and the model never ran for it.
+        let mut e = Scripted { reply: Ok(r#"{"speed":0.1}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
+        let queued = decide(Some(&mut e), &req, &c, 7).unwrap();
+        assert_eq!((queued.reason, &queued.advice), (at_once.reason, &at_once.advice));
+        assert_eq!(e.calls, 0);
+        // Another situation, a finite margin, or the key off: it queues.
+        assert!(calibrated_away(&request(Situation::HighRiskAvoidance, 0, 500), &c, 8).is_none());
+        c.min_margin.insert("adaptive_speed".into(), 2.0);
+        assert!(calibrated_away(&req, &c, 9).is_none());
+        c.min_margin.insert("adaptive_speed".into(), hybridnav_config::MARGIN_NEVER);
+        c.never_waits = false;
+        assert!(calibrated_away(&req, &c, 10).is_none());
     }
 
     #[test]

@@ -415,7 +415,8 @@ pub struct BusAdvice {
     pub speed: f32,
     /// Time spent in the model, µs (0 for a fallback that never ran it).
     pub model_us: u32,
-    /// Time the request waited in the worker's queue, µs.
+    /// Time from the request's arrival at the worker to this advice, µs: its
+    /// wait in the queue plus `model_us`.
     pub queue_us: u32,
     /// The model's log-probability margin of its choice over the next
     /// candidate (candidate scoring); NaN when not scored.

@@ -176,6 +176,12 @@ pub struct LlmConfig {
     /// (docs/experiment.md, *Asking again when the danger remains*;
     /// `configs/final-within-ttl.toml`).
     pub final_within_ttl: bool,
+    /// A request of a situation calibrated to "never the model" (a
+    /// `min_margin` of at least [`MARGIN_NEVER`]) is answered by the rules as
+    /// it arrives, never queued behind the model's work on other requests.
+    /// Default true; false, an ablation, queues it like any request (then
+    /// it waits while the model answers another situation).
+    pub never_waits: bool,
     /// With `fallback_only`: hold every answer back this long after the request
     /// arrived, ms — the rules at the model's latency, an ablation that separates
     /// timing from content. Default 0.
@@ -258,7 +264,8 @@ pub enum DeadlockEscape {
 }
 
 /// An `llm.min_margin` at or above this means "never the model" for that
-/// situation: the rules answer at once, the model does not run.
+/// situation: the rules answer, the model does not run (at once, without
+/// waiting in the queue, with `llm.never_waits`).
 pub const MARGIN_NEVER: f32 = 1e6;
 
 /// How the model answers (`llm.choice`).
@@ -289,6 +296,11 @@ impl LlmConfig {
     pub fn margin_for(&self, situation: hybridnav_protocol::Situation) -> Option<f32> {
         self.min_margin.get(situation.name()).copied()
     }
+
+    /// Whether the rules always answer `situation` (its margin is "never").
+    pub fn never_model(&self, situation: hybridnav_protocol::Situation) -> bool {
+        self.margin_for(situation).is_some_and(|m| m >= MARGIN_NEVER)
+    }
 }
 
 impl Default for LlmConfig {
@@ -304,6 +316,7 @@ impl Default for LlmConfig {
                 .map(String::from)
                 .to_vec(),
             final_within_ttl: false,
+            never_waits: true,
             rules_delay_ms: 0,
             rules_speed: DEFAULT_RULES_SPEED,
             rules_deadlock_steps: DEFAULT_RULES_DEADLOCK_STEPS,
