@@ -5,7 +5,7 @@
 //! | `trigger_to_advice` | a Trigger frame written to the serial port | the first Advice frame answering it read back (with anytime advice: the rules' provisional one) |
 //! | `trigger_to_final` | the same | the final Advice that follows a provisional one (the model's, or the rules' again) |
 //! | `ingress_hop` | an MCU frame written to the serial port | its sample received from the bus (serial-ingress decoded and published it) |
-//! | `controller_step` | `Controller::step` called | it returned (the firmware core on this host) |
+//! | `controller_step` | `Controller::step` called | it returned (the firmware core on this host; replay: the thread's CPU time, sim: the wall clock) |
 //!
 //! Values are microseconds. Histograms keep 3 significant digits (HDR), so a
 //! reported quantile is within 0.1 % of the exact one.

@@ -10,7 +10,9 @@
 //!   (round 0): `trigger_to_advice`; with anytime advice, the provisional
 //!   rules answer is followed by a final one: `trigger_to_final`. Each frame written is matched with its
 //!   sample on the bus: `ingress_hop`. `controller_step` times the firmware's
-//!   `Controller::step` on this host, fed with the captured telemetry distances.
+//!   `Controller::step` on this host, fed with the captured telemetry distances,
+//!   by the CPU time of the calling thread: the services still run beside it
+//!   and the host may take the core away mid-step, which the MCU never does.
 //! * `--corrupt KIND=RATE,...` damages the wire on the way ([`crate::corrupt`]):
 //!   the damage is counted by kind (`corrupted`), and serial-ingress must count
 //!   at least `expected_bad_frames` bad frames.
@@ -351,11 +353,24 @@ fn time_controller(policy: Policy, distances: &[[u16; 3]], lat: &mut Latencies) 
     for (k, d) in distances.iter().enumerate() {
         let r =
             Readings { tof: [Ok(d[0]), Ok(d[1]), Ok(d[2])], goal: Some(GoalFix { bearing_rad: 0.0, distance_m: 5.0 }) };
-        let t = Instant::now();
+        let t = thread_cpu_time()?;
         let _ = ctl.step(&r, k as u64 * 10_000);
-        lat.record("controller_step", t.elapsed());
+        lat.record("controller_step", thread_cpu_time()?.saturating_sub(t));
     }
     Ok(())
+}
+
+/// The CPU time this thread has used. The firmware's step on this host is
+/// timed by it, not by the wall clock: with the model working on the same two
+/// cores, one preemption (a few ms) would read as a step over the 2 ms budget
+/// — a cost of the host's scheduler, not of the code that runs on the MCU.
+/// By hand because std has no per-thread clock; libc is already in the tree.
+fn thread_cpu_time() -> anyhow::Result<Duration> {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec for the call's duration.
+    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    anyhow::ensure!(r == 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID): {}", std::io::Error::last_os_error());
+    Ok(Duration::new(u64::try_from(ts.tv_sec)?, u32::try_from(ts.tv_nsec)?))
 }
 
 /// The link to the services: those loadgen started on a pty (kept for as long
