@@ -387,7 +387,7 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                         continue;
                     }
                     if stats.model_state.load(Ordering::Relaxed) == 1
-                        && let Some(d) = worker::calibrated_away(&job.req, &cfg.llm, next_id(&ids))
+                        && let Some(d) = worker::calibrated_away(&job.req, &cfg.llm, || next_id(&ids))
                     {
                         // The rules answer this situation anyway (llm.never_waits): now, not
                         // after the model's work on another request.

@@ -220,10 +220,12 @@ pub fn provisional(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Opti
 /// (`llm.never_waits`): `decide` would give the same answer, but only once
 /// the request reached the head of the queue. `None` for any other request —
 /// another situation, `never_waits` off, or a trigger that does not decode.
-pub fn calibrated_away(req: &PromptRequest, cfg: &LlmConfig, advice_id: u32) -> Option<Decision> {
+/// `advice_id` is called only for an answer, so a request that queues takes
+/// no id.
+pub fn calibrated_away(req: &PromptRequest, cfg: &LlmConfig, advice_id: impl FnOnce() -> u32) -> Option<Decision> {
     let t = Trigger::try_from(&req.header.trigger).ok()?;
     (cfg.never_waits && cfg.never_model(t.situation()))
-        .then(|| fallback_decision(&t, cfg, req.header.round, advice_id, FallbackReason::Margin))
+        .then(|| fallback_decision(&t, cfg, req.header.round, advice_id(), FallbackReason::Margin))
 }
 
 /// The deadline of a request as an `Instant`, `margin` earlier; `None` if passed.
@@ -494,7 +496,7 @@ mod tests {
         let mut c = cfg(0);
         c.min_margin.insert("adaptive_speed".into(), hybridnav_config::MARGIN_NEVER);
         let req = request(Situation::AdaptiveSpeed, 0, 500);
-        let at_once = calibrated_away(&req, &c, 7).unwrap();
+        let at_once = calibrated_away(&req, &c, || 7).unwrap();
         assert_eq!((at_once.reason, at_once.advice.source), (FallbackReason::Margin, AdviceSource::Fallback));
         // The same answer as the queue's, and the model never ran for it.
         let mut e = Scripted { reply: Ok(r#"{"speed":0.1}"#.into()), calls: 0, scores: None, adapted: Vec::new() };
@@ -502,12 +504,12 @@ mod tests {
         assert_eq!((queued.reason, &queued.advice), (at_once.reason, &at_once.advice));
         assert_eq!(e.calls, 0);
         // Another situation, a finite margin, or the key off: it queues.
-        assert!(calibrated_away(&request(Situation::HighRiskAvoidance, 0, 500), &c, 8).is_none());
+        assert!(calibrated_away(&request(Situation::HighRiskAvoidance, 0, 500), &c, || 8).is_none());
         c.min_margin.insert("adaptive_speed".into(), 2.0);
-        assert!(calibrated_away(&req, &c, 9).is_none());
+        assert!(calibrated_away(&req, &c, || 9).is_none());
         c.min_margin.insert("adaptive_speed".into(), hybridnav_config::MARGIN_NEVER);
         c.never_waits = false;
-        assert!(calibrated_away(&req, &c, 10).is_none());
+        assert!(calibrated_away(&req, &c, || 10).is_none());
     }
 
     #[test]
