@@ -70,6 +70,12 @@ enum Command {
     },
 }
 
+/// `model_state`: the model is loaded and answers (0, the default, while it loads).
+const MODEL_LOADED: u64 = 1;
+/// `model_state`: no model (missing, corrupt or `llm.fallback_only`): the
+/// fallback answers everything.
+const MODEL_UNAVAILABLE: u64 = 2;
+
 /// Counters shared by the two threads.
 #[derive(Default)]
 struct Stats {
@@ -101,7 +107,7 @@ struct Stats {
     model_us: AtomicU64,
     /// Model answers dropped because the deadline had answered their request.
     late: AtomicU64,
-    /// 0 loading, 1 loaded, 2 unavailable (the fallback answers everything).
+    /// 0 loading, [`MODEL_LOADED`], or [`MODEL_UNAVAILABLE`] (the fallback answers everything).
     model_state: AtomicU64,
     warm_prefixes: AtomicU64,
     /// Of `warm_prefixes`, those loaded from the prefix cache on disk.
@@ -268,7 +274,7 @@ fn inference(
     let bus = Bus::open("llm-worker-inference", &bus_cfg).context("inference thread cannot join the bus")?;
     let mut advice: Publisher<topic::Advice> = bus.publisher()?;
     let mut engine = load_engine(&llm);
-    stats.model_state.store(if engine.is_some() { 1 } else { 2 }, Ordering::Relaxed);
+    stats.model_state.store(if engine.is_some() { MODEL_LOADED } else { MODEL_UNAVAILABLE }, Ordering::Relaxed);
     let rules_delay = Duration::from_millis(llm.rules_delay_ms);
     let mut to_warm: Vec<String> = prefixes().into_iter().map(|(_, _, _, p)| p).collect();
     while !shutdown.requested() {
@@ -386,11 +392,12 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                         answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
                         continue;
                     }
-                    if stats.model_state.load(Ordering::Relaxed) == 1
+                    if stats.model_state.load(Ordering::Relaxed) == MODEL_LOADED
                         && let Some(d) = worker::calibrated_away(&job.req, &cfg.llm, || next_id(&ids))
                     {
                         // The rules answer this situation anyway (llm.never_waits): now, not
-                        // after the model's work on another request.
+                        // after the model's work on another request. Without a loaded model
+                        // the request queues as before (no model: `decide` answers `no_model`).
                         answer(&mut advice, &job, Some(d), &stats);
                         continue;
                     }
