@@ -92,6 +92,20 @@ pub struct DecisionRecord {
     pub trigger: Option<Trigger>,
 }
 
+/// Reads a decision file (JSON lines, as `--decisions` writes it); a line
+/// that is not a decision record is an error naming the file and line.
+pub fn read_jsonl(path: &std::path::Path) -> anyhow::Result<Vec<DecisionRecord>> {
+    use anyhow::Context as _;
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, line)| {
+            serde_json::from_str(line).with_context(|| format!("{}:{}: not a decision record", path.display(), i + 1))
+        })
+        .collect()
+}
+
 impl DecisionRecord {
     /// (rules, model, applied) regret against the oracle, where known.
     pub fn regrets(&self) -> (Option<f32>, Option<f32>, Option<f32>) {

@@ -122,6 +122,15 @@ pub struct ExperimentArgs {
     /// oracle-labelled decisions the model's margin thresholds are calibrated.
     #[arg(long, default_value_t = 2)]
     calibration_episodes: usize,
+    /// Earlier runs' `--out` folders whose labelled decisions on the training
+    /// maps each calibrated cell adds to its own: the same cell's
+    /// `decisions/<cell>-training.jsonl` and `<cell>-calibration.jsonl`
+    /// (e.g. `q-llm-static-…`), never a measured map's file. A handful of
+    /// labels per situation decides by chance (docs/experiment.md, *A
+    /// calibration on more labels*); with these the thresholds rest on every
+    /// run's. With them, `--calibration-episodes 0` calibrates on them alone.
+    #[arg(long, value_delimiter = ',')]
+    calibration_from: Vec<PathBuf>,
     /// Q+LLM with one lever removed at a time (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
     ablations: Vec<Ablation>,
@@ -185,6 +194,33 @@ pub struct ExperimentArgs {
     latency_floor_ms: u64,
 }
 
+/// Whether two paths name one folder (an absent one only by its text).
+fn same_dir(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+/// The labelled training-map decisions of `cell` (`q-llm/static`) in earlier
+/// runs' `folders` (`--calibration-from`): each folder's
+/// `decisions/<cell>-training.jsonl` and `<cell>-calibration.jsonl`, where
+/// they exist. No other file is read, so no measured map's decision reaches a
+/// calibration.
+fn prior_decisions(folders: &[PathBuf], cell: &str) -> anyhow::Result<Vec<crate::decisions::DecisionRecord>> {
+    let stem = cell.replace('/', "-");
+    let mut out = Vec::new();
+    for d in folders {
+        for part in ["training", "calibration"] {
+            let f = d.join("decisions").join(format!("{stem}-{part}.jsonl"));
+            if f.is_file() {
+                out.extend(crate::decisions::read_jsonl(&f)?);
+            }
+        }
+    }
+    Ok(out)
+}
+
 fn parse_situation(name: &str) -> Result<Situation, String> {
     Situation::ALL.into_iter().find(|s| s.name() == name).ok_or_else(|| {
         let names: Vec<&str> = Situation::ALL.iter().map(|s| s.name()).collect();
@@ -207,6 +243,14 @@ impl ExperimentArgs {
         }
         if self.critical_mm == Some(0) {
             bail!("--critical-mm is 0: high-risk avoidance would never fire");
+        }
+        for d in &self.calibration_from {
+            if !d.join("decisions").is_dir() {
+                bail!("--calibration-from {}: no decisions/ folder there (an experiment's --out)", d.display());
+            }
+            if same_dir(d, &self.out) {
+                bail!("--calibration-from {} is this run's --out: its decisions would be counted twice", d.display());
+            }
         }
         Ok(())
     }
@@ -506,6 +550,9 @@ struct Plan {
     rows: Vec<Row>,
     reports: BTreeMap<String, Vec<SimReport>>,
     calibrations: BTreeMap<String, Vec<Calibration>>,
+    /// Per calibrated cell, how many of its calibration's decisions came from
+    /// earlier runs (`--calibration-from`).
+    prior_decisions: BTreeMap<String, usize>,
     /// Per advised cell, the median final-answer latency of its store-filling
     /// runs, ms: the model answering every trigger (nothing calibrated yet).
     fill_latency_ms: BTreeMap<String, u64>,
@@ -592,7 +639,7 @@ impl Plan {
         let mut v = v.clone();
         if v.method.llm() && !v.method.rules_only() && v.store_episodes > 0 {
             self.fill_store(&v, &at)?;
-            if v.calibrate && self.a.calibration_episodes > 0 {
+            if v.calibrate && (self.a.calibration_episodes > 0 || !self.a.calibration_from.is_empty()) {
                 self.calibrate_cell(&mut v, &at)?;
             }
         }
@@ -624,13 +671,27 @@ impl Plan {
 
     /// Calibrates the cell's margins on oracle-labelled episodes on the
     /// training maps — the model as it will be measured, with the filled
-    /// store — and puts them into its service config.
+    /// store — and on the same cell's labelled training-map decisions of
+    /// earlier runs (`--calibration-from`), and puts them into its service
+    /// config.
     fn calibrate_cell(&mut self, v: &mut Variant, at: &CellRun<'_>) -> anyhow::Result<()> {
         let CellRun { scenario, trained, work, cell } = *at;
         let n = self.a.calibration_episodes;
-        self.say(format!("{cell}: calibrating, {n} episodes per training map"));
-        let (decisions, _) = self.training_runs(v, scenario, trained, work, n, 2500, true)?;
-        write_jsonl(&self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))), &decisions)?;
+        let mut decisions = Vec::new();
+        if n > 0 {
+            self.say(format!("{cell}: calibrating, {n} episodes per training map"));
+            decisions = self.training_runs(v, scenario, trained, work, n, 2500, true)?.0;
+            write_jsonl(
+                &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
+                &decisions,
+            )?;
+        }
+        let prior = prior_decisions(&self.a.calibration_from, cell)?;
+        if !self.a.calibration_from.is_empty() {
+            self.say(format!("{cell}: {} decisions of earlier runs added to the calibration", prior.len()));
+            self.prior_decisions.insert(cell.to_string(), prior.len());
+        }
+        decisions.extend(prior);
         let cal =
             calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations(), &v.service.llm.anytime);
         crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
@@ -1134,12 +1195,26 @@ fn curve_md(curve: &Curves) -> String {
     md
 }
 
-fn calibration_md(cal: &BTreeMap<String, Vec<Calibration>>) -> String {
+fn calibration_md(
+    cal: &BTreeMap<String, Vec<Calibration>>,
+    prior: &BTreeMap<String, usize>,
+    from: &[PathBuf],
+) -> String {
     let mut md = String::new();
     if cal.is_empty() {
         return md;
     }
     let _ = writeln!(md, "\n### Calibration on training maps (when the model may overrule the rules)\n");
+    if !from.is_empty() {
+        let folders: Vec<String> = from.iter().map(|d| d.display().to_string()).collect();
+        let counts: Vec<String> = prior.iter().map(|(c, n)| format!("{c} {n}")).collect();
+        let _ = writeln!(
+            md,
+            "With the labelled training-map decisions of earlier runs (`--calibration-from {}`): {}.\n",
+            folders.join(","),
+            counts.join(", ")
+        );
+    }
     let _ = writeln!(
         md,
         "| cell | situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept | kept gain |"
@@ -1226,6 +1301,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         rows: Vec::new(),
         reports: BTreeMap::new(),
         calibrations: BTreeMap::new(),
+        prior_decisions: BTreeMap::new(),
         fill_latency_ms: BTreeMap::new(),
         t0: Instant::now(),
     };
@@ -1264,6 +1340,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
             "situations": a.enabled_situations().iter().map(|s| s.name()).collect::<Vec<_>>(),
             "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
+            "calibration_from": a.calibration_from, "calibration_prior_decisions": plan.prior_decisions,
             "wall_time_s": wall_s,
             "runs": plan.reports,
         }),
@@ -1272,7 +1349,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
     std::fs::write(a.out.join("results.csv"), csv(&plan.rows)).context("cannot write results.csv")?;
     plots(&a, &cells, &curve)?;
     let mut md = markdown(&a, &cells, &cmp, &curve, wall_s);
-    md.push_str(&calibration_md(&plan.calibrations));
+    md.push_str(&calibration_md(&plan.calibrations, &plan.prior_decisions, &a.calibration_from));
     std::fs::write(a.out.join("results.md"), &md).context("cannot write results.md")?;
     println!("{md}");
     Ok(())
@@ -1291,6 +1368,37 @@ mod tests {
 
     fn args(extra: &[&str]) -> ExperimentArgs {
         Cli::try_parse_from([&["experiment"], extra].concat()).unwrap().a
+    }
+
+    #[test]
+    fn earlier_runs_give_the_calibration_their_training_map_decisions_of_the_same_cell_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("decisions");
+        std::fs::create_dir_all(&d).unwrap();
+        let line = |id: usize| {
+            format!(
+                "{{\"trigger_id\":{id},\"situation\":\"deadlock_resolution\",\"sim_us\":0,\"episode\":0,\"applied\":\"llm\",\"overrode_rules\":false}}\n"
+            )
+        };
+        let write = |name: &str, n: usize| std::fs::write(d.join(name), (0..n).map(line).collect::<String>()).unwrap();
+        write("q-llm-static-training.jsonl", 3);
+        write("q-llm-static-calibration.jsonl", 2);
+        write("q-llm-static-barn_31.jsonl", 7); // a measured map: never read
+        write("q-llm-dynamic-training.jsonl", 11); // another cell
+        write("dqn-llm-static-training.jsonl", 13); // another method
+        let folders = vec![dir.path().to_path_buf()];
+        assert_eq!(prior_decisions(&folders, "q-llm/static").unwrap().len(), 5);
+        assert_eq!(prior_decisions(&folders, "q-llm/dynamic").unwrap().len(), 11);
+        assert_eq!(prior_decisions(&folders, "dqn-rules/static").unwrap().len(), 0, "absent files are none");
+        std::fs::write(d.join("q-llm-static-calibration.jsonl"), "{\"trigger_id\":\n").unwrap();
+        let err = prior_decisions(&folders, "q-llm/static").unwrap_err().to_string();
+        assert!(err.contains("q-llm-static-calibration.jsonl:1"), "{err}");
+
+        let from = dir.path().display().to_string();
+        assert!(args(&["--calibration-from", &from]).check().is_ok());
+        let err = |extra: &[&str]| args(extra).check().unwrap_err().to_string();
+        assert!(err(&["--calibration-from", "/nonexistent/run"]).contains("no decisions/ folder"));
+        assert!(err(&["--calibration-from", &from, "--out", &from]).contains("counted twice"));
     }
 
     #[test]
@@ -1335,6 +1443,7 @@ mod tests {
             rows: Vec::new(),
             reports: BTreeMap::new(),
             calibrations: BTreeMap::new(),
+            prior_decisions: BTreeMap::new(),
             fill_latency_ms: BTreeMap::new(),
             t0: Instant::now(),
         };

@@ -86,12 +86,7 @@ struct OracleArgs {
 fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
     let mut records = Vec::new();
     for f in &a.files {
-        let text = std::fs::read_to_string(f).with_context(|| format!("cannot read {}", f.display()))?;
-        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let r: decisions::DecisionRecord = serde_json::from_str(line)
-                .with_context(|| format!("{}:{}: not a decision record", f.display(), i + 1))?;
-            records.push(r);
-        }
+        records.extend(decisions::read_jsonl(f)?);
     }
     println!(
         "{} decisions, {} oracle-labelled\n",
