@@ -194,6 +194,43 @@ pub struct ExperimentArgs {
     latency_floor_ms: u64,
 }
 
+/// Who gave each trigger's final answer: `model`, `rules (REASON)` (the
+/// fallback, with its reason: `deadline`, `expired`, `margin`, …), or `none`
+/// (no final answer reached the robot; the provisional rules answer of an
+/// anytime situation, if any, was driven).
+fn answer_tally(decisions: &[crate::decisions::DecisionRecord]) -> BTreeMap<String, usize> {
+    let mut tally = BTreeMap::new();
+    for d in decisions {
+        let key = match (d.answer_source.as_deref(), d.fallback_reason.as_deref()) {
+            (None, _) => "none".to_string(),
+            (Some("fallback"), reason) => format!("rules ({})", reason.unwrap_or("unknown")),
+            (Some("llm" | "correction"), _) => "model".to_string(),
+            (Some(other), _) => other.to_string(),
+        };
+        *tally.entry(key).or_insert(0) += 1;
+    }
+    tally
+}
+
+/// The store-filling runs' answers per cell: how often the model answered
+/// and how often, and why, the rules did (the misses of the model before
+/// anything is calibrated).
+fn fill_md(fill: &BTreeMap<String, BTreeMap<String, usize>>) -> String {
+    let mut md = String::new();
+    if fill.is_empty() {
+        return md;
+    }
+    let _ = writeln!(md, "\n### Store filling on training maps (who answered)\n");
+    let _ = writeln!(md, "| cell | triggers | final answers |");
+    let _ = writeln!(md, "|---|---|---|");
+    for (cell, tally) in fill {
+        let n: usize = tally.values().sum();
+        let parts: Vec<String> = tally.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let _ = writeln!(md, "| {cell} | {n} | {} |", parts.join(", "));
+    }
+    md
+}
+
 /// Whether two paths name one folder (an absent one only by its text).
 fn same_dir(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
@@ -553,6 +590,9 @@ struct Plan {
     /// Per calibrated cell, how many of its calibration's decisions came from
     /// earlier runs (`--calibration-from`).
     prior_decisions: BTreeMap<String, usize>,
+    /// Per advised cell, who gave the final answers of its store-filling runs
+    /// ([`answer_tally`]).
+    fill_answers: BTreeMap<String, BTreeMap<String, usize>>,
     /// Per advised cell, the median final-answer latency of its store-filling
     /// runs, ms: the model answering every trigger (nothing calibrated yet).
     fill_latency_ms: BTreeMap<String, u64>,
@@ -662,6 +702,7 @@ impl Plan {
             self.fill_latency_ms.insert(cell.to_string(), c.final_latency_us.0 / 1000);
         }
         write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
+        self.fill_answers.insert(cell.to_string(), answer_tally(&decisions));
         if v.oracle_examples {
             let n = import_oracle_examples(work, &decisions)?;
             self.say(format!("{cell}: {n} oracle-labelled examples into its store"));
@@ -1302,6 +1343,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
         reports: BTreeMap::new(),
         calibrations: BTreeMap::new(),
         prior_decisions: BTreeMap::new(),
+        fill_answers: BTreeMap::new(),
         fill_latency_ms: BTreeMap::new(),
         t0: Instant::now(),
     };
@@ -1340,6 +1382,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
             "situations": a.enabled_situations().iter().map(|s| s.name()).collect::<Vec<_>>(),
             "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
+            "store_fill_answers": plan.fill_answers,
             "calibration_from": a.calibration_from, "calibration_prior_decisions": plan.prior_decisions,
             "wall_time_s": wall_s,
             "runs": plan.reports,
@@ -1349,6 +1392,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
     std::fs::write(a.out.join("results.csv"), csv(&plan.rows)).context("cannot write results.csv")?;
     plots(&a, &cells, &curve)?;
     let mut md = markdown(&a, &cells, &cmp, &curve, wall_s);
+    md.push_str(&fill_md(&plan.fill_answers));
     md.push_str(&calibration_md(&plan.calibrations, &plan.prior_decisions, &a.calibration_from));
     std::fs::write(a.out.join("results.md"), &md).context("cannot write results.md")?;
     println!("{md}");
@@ -1402,6 +1446,36 @@ mod tests {
     }
 
     #[test]
+    fn the_store_filling_runs_report_who_answered_and_why_the_model_did_not() {
+        let rec = |source: Option<&str>, reason: Option<&str>| {
+            let j = serde_json::json!({
+                "trigger_id": 1, "situation": "adaptive_speed", "sim_us": 0, "episode": 0,
+                "applied": "fallback", "overrode_rules": false,
+                "answer_source": source, "fallback_reason": reason,
+            });
+            serde_json::from_value::<crate::decisions::DecisionRecord>(j).unwrap()
+        };
+        let decisions = [
+            rec(Some("llm"), None),
+            rec(Some("llm"), None),
+            rec(Some("correction"), None),
+            rec(Some("fallback"), Some("deadline")),
+            rec(Some("fallback"), Some("deadline")),
+            rec(Some("fallback"), Some("margin")),
+            rec(None, None),
+        ];
+        let tally = answer_tally(&decisions);
+        let want: BTreeMap<String, usize> = [("model", 3), ("rules (deadline)", 2), ("rules (margin)", 1), ("none", 1)]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        assert_eq!(tally, want);
+        let md = fill_md(&BTreeMap::from([("q-llm/static".to_string(), tally)]));
+        assert!(md.contains("| q-llm/static | 7 | model 3, none 1, rules (deadline) 2, rules (margin) 1 |"), "{md}");
+        assert_eq!(fill_md(&BTreeMap::new()), "", "no advised cell, no section");
+    }
+
+    #[test]
     fn arguments_that_measure_nothing_or_break_the_split_are_refused_up_front() {
         assert!(args(&[]).check().is_ok());
         let err = |extra: &[&str]| args(extra).check().unwrap_err().to_string();
@@ -1444,6 +1518,7 @@ mod tests {
             reports: BTreeMap::new(),
             calibrations: BTreeMap::new(),
             prior_decisions: BTreeMap::new(),
+            fill_answers: BTreeMap::new(),
             fill_latency_ms: BTreeMap::new(),
             t0: Instant::now(),
         };
