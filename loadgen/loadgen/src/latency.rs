@@ -5,7 +5,7 @@
 //! | `trigger_to_advice` | a Trigger frame written to the serial port | the first Advice frame answering it read back (with anytime advice: the rules' provisional one) |
 //! | `trigger_to_final` | the same | the final Advice that follows a provisional one (the model's, or the rules' again) |
 //! | `ingress_hop` | an MCU frame written to the serial port | its sample received from the bus (serial-ingress decoded and published it) |
-//! | `controller_step` | `Controller::step` called | it returned (the firmware core on this host; replay: the thread's CPU time, sim: the wall clock) |
+//! | `controller_step` | `Controller::step` called | it returned (the firmware core on this host, timed by the thread's CPU time) |
 //!
 //! Values are microseconds. Histograms keep 3 significant digits (HDR), so a
 //! reported quantile is within 0.1 % of the exact one.
@@ -15,6 +15,20 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::time::Duration;
+
+/// The CPU time this thread has used. The firmware's step on this host (the
+/// `controller_step` path of replay and sim) is timed by it, not by the wall
+/// clock: with the model working on the same two cores, one preemption (a
+/// few ms) would read as a step over the 2 ms budget — a cost of the host's
+/// scheduler, not of the code that runs on the MCU.
+/// By hand because std has no per-thread clock; libc is already in the tree.
+pub fn thread_cpu_time() -> anyhow::Result<Duration> {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec for the call's duration.
+    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    anyhow::ensure!(r == 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID): {}", std::io::Error::last_os_error());
+    Ok(Duration::new(u64::try_from(ts.tv_sec)?, u32::try_from(ts.tv_nsec)?))
+}
 
 /// Summary of one path, µs.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]

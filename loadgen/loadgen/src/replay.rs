@@ -353,24 +353,11 @@ fn time_controller(policy: Policy, distances: &[[u16; 3]], lat: &mut Latencies) 
     for (k, d) in distances.iter().enumerate() {
         let r =
             Readings { tof: [Ok(d[0]), Ok(d[1]), Ok(d[2])], goal: Some(GoalFix { bearing_rad: 0.0, distance_m: 5.0 }) };
-        let t = thread_cpu_time()?;
+        let t = crate::latency::thread_cpu_time()?;
         let _ = ctl.step(&r, k as u64 * 10_000);
-        lat.record("controller_step", thread_cpu_time()?.saturating_sub(t));
+        lat.record("controller_step", crate::latency::thread_cpu_time()?.saturating_sub(t));
     }
     Ok(())
-}
-
-/// The CPU time this thread has used. The firmware's step on this host is
-/// timed by it, not by the wall clock: with the model working on the same two
-/// cores, one preemption (a few ms) would read as a step over the 2 ms budget
-/// — a cost of the host's scheduler, not of the code that runs on the MCU.
-/// By hand because std has no per-thread clock; libc is already in the tree.
-fn thread_cpu_time() -> anyhow::Result<Duration> {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `ts` is a valid, writable timespec for the call's duration.
-    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    anyhow::ensure!(r == 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID): {}", std::io::Error::last_os_error());
-    Ok(Duration::new(u64::try_from(ts.tv_sec)?, u32::try_from(ts.tv_nsec)?))
 }
 
 /// The link to the services: those loadgen started on a pty (kept for as long

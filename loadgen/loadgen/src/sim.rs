@@ -633,9 +633,9 @@ impl Rig<'_> {
             self.g.mcu_us = next_us;
             let readings = self.world.sense();
             seen.push(&readings);
-            let t0 = Instant::now();
+            let t0 = crate::latency::thread_cpu_time()?;
             let out = self.ctl.step(&readings, next_us);
-            self.g.lat.record("controller_step", t0.elapsed());
+            self.g.lat.record("controller_step", crate::latency::thread_cpu_time()?.saturating_sub(t0));
             let (motor, trigger, frames) = (out.motor, out.events.trigger, out.frames.to_vec());
             let (applied, refused) = (out.events.advice_applied, out.events.shield_refused);
             // The oracle forks here: the controller after this step, the world
