@@ -76,6 +76,18 @@ const MODEL_LOADED: u64 = 1;
 /// fallback answers everything.
 const MODEL_UNAVAILABLE: u64 = 2;
 
+/// Whether a request of a situation calibrated to "never the model" is
+/// answered by the rules as it arrives (`llm.never_waits`, checked by
+/// [`worker::calibrated_away`]): while the model is loaded or still loading —
+/// the answer is the rules' either way, and a queued request would wait for
+/// the load (seconds on a Pi with a larger model) or for the model's work on
+/// another request. Without a model (`model_state` [`MODEL_UNAVAILABLE`], or
+/// `llm.fallback_only` before the inference thread has said so) it queues:
+/// the queue answers at once then, with the reason `no_model`.
+fn answers_on_arrival(model_state: u64, fallback_only: bool) -> bool {
+    !fallback_only && model_state != MODEL_UNAVAILABLE
+}
+
 /// Counters shared by the two threads.
 #[derive(Default)]
 struct Stats {
@@ -392,12 +404,11 @@ fn run(cfg: Config) -> anyhow::Result<()> {
                         answer(&mut advice, &job, decide(None, &job.req, &cfg.llm, id), &stats);
                         continue;
                     }
-                    if stats.model_state.load(Ordering::Relaxed) == MODEL_LOADED
+                    if answers_on_arrival(stats.model_state.load(Ordering::Relaxed), cfg.llm.fallback_only)
                         && let Some(d) = worker::calibrated_away(&job.req, &cfg.llm, || next_id(&ids))
                     {
                         // The rules answer this situation anyway (llm.never_waits): now, not
-                        // after the model's work on another request. Without a loaded model
-                        // the request queues as before (no model: `decide` answers `no_model`).
+                        // after the model's work on another request or its loading.
                         answer(&mut advice, &job, Some(d), &stats);
                         continue;
                     }
@@ -639,6 +650,14 @@ fn main() -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_request_calibrated_away_skips_the_queue_while_the_model_loads_but_not_without_a_model() {
+        assert!(answers_on_arrival(0, false), "loading: the rules answer now, not after the load");
+        assert!(answers_on_arrival(MODEL_LOADED, false));
+        assert!(!answers_on_arrival(MODEL_UNAVAILABLE, false), "no model: the queue answers no_model");
+        assert!(!answers_on_arrival(0, true), "fallback_only: no_model, even before the thread has said so");
+    }
 
     #[test]
     fn the_bench_report_is_json_whatever_the_model_path_holds() {

@@ -178,7 +178,8 @@ pub struct LlmConfig {
     pub final_within_ttl: bool,
     /// A request of a situation calibrated to "never the model" (a
     /// `min_margin` of at least [`MARGIN_NEVER`]) is answered by the rules as
-    /// it arrives, never queued behind the model's work on other requests.
+    /// it arrives, never queued behind the model's work on other requests or
+    /// its loading (without a model it queues and is answered `no_model`).
     /// Default true; false, an ablation, queues it like any request (then
     /// it waits while the model answers another situation).
     pub never_waits: bool,
