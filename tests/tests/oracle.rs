@@ -63,6 +63,46 @@ fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
     assert!(by.values().any(|s| s["oracle"]["rules"]["n"].as_u64().unwrap_or(0) > 0), "{r}");
 }
 
+/// With the model answering, every trigger it answered also gets the score
+/// of what the robot got (`model_delivered`: the rules' provisional answer,
+/// then the model's, each at the step it arrived), and no other trigger does.
+/// Fails if the sim stops recording what reached the controller, or the
+/// labels stop replaying it.
+#[test]
+fn the_triggers_the_model_answered_are_scored_as_the_robot_got_them() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("decisions.jsonl");
+    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
+    let run = Command::new(&loadgen)
+        .current_dir(root())
+        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", "static"])
+        .args(["--method", "q-llm", "--episodes", "1", "--seed", "3", "--oracle", "--decisions"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let labelled: Vec<&serde_json::Value> = lines.iter().filter(|d| d["oracle"].is_object()).collect();
+    let answered = labelled.iter().filter(|d| d["model_advice"].is_string()).count();
+    assert!(answered >= 3, "the model answered {answered} labelled triggers of {}: too few to check", lines.len());
+    let mut replayed = 0;
+    for d in &labelled {
+        let delivered = d["oracle"]["model_delivered"].as_f64();
+        assert_eq!(delivered.is_some(), d["model_advice"].is_string(), "{d}");
+        // Where nothing else reached the robot within the horizon, the replay
+        // of what it got is the run itself: the same horizon score, and not
+        // the score of no advice at all (what an empty replay would give).
+        if let (Some(x), Some(actual)) = (delivered, d["score"].as_f64()) {
+            let none = d["oracle"]["no_advice_score"].as_f64().unwrap();
+            replayed += usize::from((x - actual).abs() < 1e-3 && (x - none).abs() > 1e-3);
+        }
+    }
+    assert!(replayed >= 1, "no delivered score reproduces its own run: {labelled:#?}");
+}
+
 /// The committed labelled set (training-map decisions of the full experiment,
 /// `make experiment`, in `docs/results/decisions/`) stays readable by the
 /// current `loadgen oracle`: every line parses and every labelled decision is

@@ -28,7 +28,7 @@
 //! cell; the table of how often the model overrode the rules and how often
 //! that helped goes into the results.
 
-use crate::decisions::DecisionRecord;
+use crate::decisions::{DecisionRecord, ModelScore};
 use hybridnav_config::MARGIN_NEVER;
 use hybridnav_protocol::Situation;
 use serde::Serialize;
@@ -119,11 +119,15 @@ pub fn too_slow(anytime: bool, late: usize, in_time: usize, min_kept: usize) -> 
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions or requests to the
 /// model; `anytime` names the situations answered anytime (`llm.anytime`).
-pub fn calibrate(
+/// The model's answers are scored as `how` says ([`ModelScore::Content`]:
+/// its candidate's rollout; [`ModelScore::Delivered`]: as the robot got
+/// them, late by their latency).
+pub fn calibrate_by(
     records: &[DecisionRecord],
     min_kept: usize,
     situations: &[Situation],
     anytime: &[String],
+    how: ModelScore,
 ) -> Vec<Calibration> {
     let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> =
         situations.iter().map(|s| (s.name().to_string(), Vec::new())).collect();
@@ -136,7 +140,7 @@ pub fn calibrate(
             a.0 += usize::from(r.model_advice.is_some());
             a.1 += usize::from(late);
         }
-        let (Some(rules), Some(model)) = (r.regrets().0, r.regrets().1) else { continue };
+        let (Some(rules), Some(model)) = (r.regrets().0, r.model_regret(how)) else { continue };
         let gain = rules - model;
         by.entry(r.situation.clone()).or_default().push((r.model_margin, gain));
         if r.model_advice != r.rules_advice {
@@ -219,6 +223,10 @@ mod tests {
     use super::*;
     use crate::oracle::{Candidate, OracleLabel};
 
+    fn calibrate(records: &[DecisionRecord], min_kept: usize, s: &[Situation], anytime: &[String]) -> Vec<Calibration> {
+        calibrate_by(records, min_kept, s, anytime, ModelScore::Content)
+    }
+
     fn rec(margin: Option<f32>, rules_score: f32, model_score: f32) -> DecisionRecord {
         let c = |a: &str, s: f32| Candidate { advice: a.into(), answer: a.into(), score: s, good: true };
         let best = rules_score.max(model_score);
@@ -245,6 +253,7 @@ mod tests {
                 best_score: best,
                 no_advice_score: 0.0,
                 tolerance: 0.1,
+                model_delivered: None,
             }),
             model_margin: margin,
             fallback_reason: None,
@@ -300,6 +309,28 @@ mod tests {
         assert_eq!(calibrate(&generated, 5, &[], &[])[0].threshold, Some(MARGIN_NEVER));
         assert!(!clearly_gains(&[1.0]), "one decision is no evidence");
         assert!(clearly_gains(&[1.0, 1.1, 0.9]));
+    }
+
+    /// Scored as delivered, a model whose answers are better in content but
+    /// come too late to help is given no situation; records without a
+    /// delivered score are not labels then.
+    #[test]
+    fn the_model_scored_as_the_robot_got_it_loses_what_its_latency_cost() {
+        let late = |g: f32| {
+            let mut r = rec(None, 0.0, 1.0 + g);
+            if let Some(o) = r.oracle.as_mut() {
+                o.model_delivered = Some(-0.5 + g);
+            }
+            r
+        };
+        let rs: Vec<_> = [0.0, 0.1, -0.1, 0.2, 0.05].into_iter().map(late).collect();
+        assert_eq!(calibrate(&rs, 5, &[], &[])[0].threshold, Some(0.0), "content alone: the model gains");
+        let c = &calibrate_by(&rs, 5, &[], &[], ModelScore::Delivered)[0];
+        assert_eq!((c.threshold, c.decisions), (Some(MARGIN_NEVER), 5), "{c:?}");
+        assert!(c.mean_gain < -0.4, "{c:?}");
+        let unlabelled: Vec<_> = (0..5).map(|_| rec(None, 0.0, 1.0)).collect();
+        let c = &calibrate_by(&unlabelled, 5, &[], &[], ModelScore::Delivered)[0];
+        assert_eq!((c.threshold, c.decisions), (None, 0), "no delivered score, no label: {c:?}");
     }
 
     /// Too few labels decide nothing, either way: a situation with fewer than

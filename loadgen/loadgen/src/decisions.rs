@@ -106,12 +106,42 @@ pub fn read_jsonl(path: &std::path::Path) -> anyhow::Result<Vec<DecisionRecord>>
         .collect()
 }
 
+/// How the calibration scores the model's answer (`loadgen experiment
+/// --calibration-score`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelScore {
+    /// Its candidate's rollout: delivered as the rules' answer is, right
+    /// after the trigger — its content alone.
+    #[default]
+    Content,
+    /// What the controller received for the trigger, each advice at the step
+    /// it arrived ([`OracleLabel::model_delivered`]): its content, late by its
+    /// latency, after the rules' provisional answer in anytime situations.
+    /// Records without it are not labels.
+    Delivered,
+}
+
 impl DecisionRecord {
     /// (rules, model, applied) regret against the oracle, where known.
     pub fn regrets(&self) -> (Option<f32>, Option<f32>, Option<f32>) {
         let Some(o) = &self.oracle else { return (None, None, None) };
         let r = |a: &Option<String>| a.as_deref().and_then(|a| o.regret(a));
         (r(&self.rules_advice), r(&self.model_advice), r(&self.applied_advice))
+    }
+
+    /// The model's regret scored as `how` says, where it answered and the
+    /// label has it (delivered: below zero where what the robot got beat
+    /// every single candidate).
+    pub fn model_regret(&self, how: ModelScore) -> Option<f32> {
+        match how {
+            ModelScore::Content => self.regrets().1,
+            ModelScore::Delivered => {
+                let o = self.oracle.as_ref()?;
+                self.model_advice.as_ref()?;
+                o.model_delivered.map(|d| o.best_score - d)
+            }
+        }
     }
 }
 
@@ -351,6 +381,12 @@ impl Decisions {
             r.fallback_reason = (reason != hybridnav_bus::FallbackReason::None).then(|| reason.name().to_string());
             r.worker_us = Some(a.queue_us);
         }
+    }
+
+    /// Whether the model's own answer (first round) reached the robot for
+    /// this trigger.
+    pub fn model_answered(&self, trigger_id: u32) -> bool {
+        self.by_trigger.get(&trigger_id).and_then(|i| self.records.get(*i)).is_some_and(|r| r.model_advice.is_some())
     }
 
     /// Attaches the oracle's verdict to a trigger's record.

@@ -24,7 +24,8 @@
 //!
 //! Non-LLM methods are bit-for-bit reproducible from config and seed.
 
-use crate::calibrate::{Calibration, calibrate};
+use crate::calibrate::{Calibration, calibrate_by};
+use crate::decisions::ModelScore;
 use crate::plot::{self, Bar};
 use crate::sim::{self, EpisodeRecord, Method, ScenarioArg, SimOptions, SimReport, SimRun};
 use crate::{service_config, start_goal, write_json, write_jsonl};
@@ -131,6 +132,13 @@ pub struct ExperimentArgs {
     /// run's. With them, `--calibration-episodes 0` calibrates on them alone.
     #[arg(long, value_delimiter = ',')]
     calibration_from: Vec<PathBuf>,
+    /// How the calibration scores the model's answers: `content` (its
+    /// candidate delivered right after the trigger, as the rules' answers
+    /// arrive) or `delivered` (what the robot got: late by the model's
+    /// latency, after the rules' provisional answer in anytime situations;
+    /// needs labels with a delivered score, which `--oracle` runs write).
+    #[arg(long, value_enum, default_value_t = ModelScore::Content)]
+    calibration_score: ModelScore,
     /// Q+LLM with one lever removed at a time (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
     ablations: Vec<Ablation>,
@@ -733,8 +741,13 @@ impl Plan {
             self.prior_decisions.insert(cell.to_string(), prior.len());
         }
         decisions.extend(prior);
-        let cal =
-            calibrate(&decisions, crate::calibrate::MIN_KEPT, &self.a.enabled_situations(), &v.service.llm.anytime);
+        let cal = calibrate_by(
+            &decisions,
+            crate::calibrate::MIN_KEPT,
+            &self.a.enabled_situations(),
+            &v.service.llm.anytime,
+            self.a.calibration_score,
+        );
         crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
         self.calibrations.insert(cell.to_string(), cal);
         Ok(())
@@ -1239,15 +1252,22 @@ fn curve_md(curve: &Curves) -> String {
 fn calibration_md(
     cal: &BTreeMap<String, Vec<Calibration>>,
     prior: &BTreeMap<String, usize>,
-    from: &[PathBuf],
+    a: &ExperimentArgs,
 ) -> String {
     let mut md = String::new();
     if cal.is_empty() {
         return md;
     }
     let _ = writeln!(md, "\n### Calibration on training maps (when the model may overrule the rules)\n");
-    if !from.is_empty() {
-        let folders: Vec<String> = from.iter().map(|d| d.display().to_string()).collect();
+    if a.calibration_score == ModelScore::Delivered {
+        let _ = writeln!(
+            md,
+            "The model's answers scored as the robot got them (`--calibration-score delivered`): late by \
+             their latency, after the rules' provisional answer in anytime situations.\n"
+        );
+    }
+    if !a.calibration_from.is_empty() {
+        let folders: Vec<String> = a.calibration_from.iter().map(|d| d.display().to_string()).collect();
         let counts: Vec<String> = prior.iter().map(|(c, n)| format!("{c} {n}")).collect();
         let _ = writeln!(
             md,
@@ -1383,7 +1403,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
             "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
             "store_fill_answers": plan.fill_answers,
-            "calibration_from": a.calibration_from, "calibration_prior_decisions": plan.prior_decisions,
+            "calibration_from": a.calibration_from, "calibration_score": a.calibration_score, "calibration_prior_decisions": plan.prior_decisions,
             "wall_time_s": wall_s,
             "runs": plan.reports,
         }),
@@ -1393,7 +1413,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
     plots(&a, &cells, &curve)?;
     let mut md = markdown(&a, &cells, &cmp, &curve, wall_s);
     md.push_str(&fill_md(&plan.fill_answers));
-    md.push_str(&calibration_md(&plan.calibrations, &plan.prior_decisions, &a.calibration_from));
+    md.push_str(&calibration_md(&plan.calibrations, &plan.prior_decisions, &a));
     std::fs::write(a.out.join("results.md"), &md).context("cannot write results.md")?;
     println!("{md}");
     Ok(())

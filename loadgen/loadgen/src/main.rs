@@ -81,6 +81,10 @@ struct OracleArgs {
     /// Also print the margin calibration these decisions give.
     #[arg(long)]
     calibrate: bool,
+    /// How that calibration scores the model's answers (`content`, or
+    /// `delivered`: as the robot got them).
+    #[arg(long, value_enum, default_value_t = decisions::ModelScore::Content)]
+    calibration_score: decisions::ModelScore,
 }
 
 fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
@@ -99,7 +103,7 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
             "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
         );
         let anytime = hybridnav_config::LlmConfig::default().anytime;
-        for c in calibrate::calibrate(&records, calibrate::MIN_KEPT, &[], &anytime) {
+        for c in calibrate::calibrate_by(&records, calibrate::MIN_KEPT, &[], &anytime, a.calibration_score) {
             let th = c.threshold_words();
             println!(
                 "| {} | {} | {} | {} | {:+.2} | {th} | {} |",

@@ -18,7 +18,10 @@
 //! candidate's regret is the best score minus its own. All candidates arrive
 //! at the same moment, so the oracle ranks content; what latency costs is
 //! measured by the experiment's ablations (rules delayed by the model's
-//! latency), not here.
+//! latency) and, for a trigger the model answered, by one more rollout of
+//! what the controller actually received for it, each advice at the step it
+//! arrived ([`OracleLabel::model_delivered`]: in anytime situations the
+//! rules' provisional answer first, then the model's, late by its latency).
 
 use crate::decisions::describe;
 use hybridnav_advice::{Answer, candidates, to_advice};
@@ -70,6 +73,14 @@ pub struct OracleLabel {
     pub no_advice_score: f32,
     /// The acceptance tolerance used.
     pub tolerance: f32,
+    /// Where the model answered this trigger: the horizon's return of what the
+    /// controller received for it, each advice at the step it arrived — the
+    /// model's answer as the robot got it. Compared with the rules'
+    /// candidate (delivered at `delay_ms`, as the rules' answers arrive) it
+    /// charges the model its latency (`loadgen experiment
+    /// --calibration-score delivered`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_delivered: Option<f32>,
 }
 
 impl OracleLabel {
@@ -83,16 +94,22 @@ impl OracleLabel {
 /// low bits), and never 0 (which a Horizon uses for "no advice").
 const ROLLOUT_ADVICE_ID: u32 = 0xfff0_0000;
 
+/// When an advice handed over `delay_ms` after a trigger at `now_us` reaches
+/// the controller: the step at or after it, at least the next one.
+pub fn delivery_us(now_us: u64, delay_ms: u64) -> u64 {
+    now_us + delay_ms.max(10).div_ceil(10) * 10_000
+}
+
 /// Runs one rollout: `ctl` and `world` as they were right after the step that
 /// sent trigger `trigger_id` at `now_us`, whose motor command `motor` is still
-/// to be driven; `advice` (wire bytes) reaches the controller `delay_ms` later.
+/// to be driven; each of `deliveries` (simulated time, µs; wire bytes), in
+/// time order, reaches the controller at the first step at or after its time.
 pub fn rollout(
     mut ctl: Controller,
     mut world: World,
     motor: MotorCommand,
     now_us: u64,
-    advice: Option<&[u8]>,
-    delay_ms: u64,
+    deliveries: &[(u64, &[u8])],
     trigger_id: u32,
 ) -> Option<Horizon> {
     ctl.set_assistance(false);
@@ -103,8 +120,7 @@ pub fn rollout(
             _ => None,
         })
     };
-    let deliver_at = now_us + delay_ms.max(10).div_ceil(10) * 10_000;
-    let mut advice = advice;
+    let mut pending = deliveries;
     let mut t = now_us;
     let mut motor = motor;
     // Enough steps for the longest horizon, with a margin.
@@ -114,10 +130,11 @@ pub fn rollout(
             return find(ctl.end_episode(end, t));
         }
         t += 10_000;
-        if t >= deliver_at
-            && let Some(bytes) = advice.take()
+        while let Some(((at, bytes), rest)) = pending.split_first()
+            && t >= *at
         {
             ctl.receive(bytes);
+            pending = rest;
         }
         let readings = world.sense();
         let out = ctl.step(&readings, t);
@@ -127,6 +144,21 @@ pub fn rollout(
         motor = out.motor;
     }
     None
+}
+
+/// The horizon's return of what the controller received for `trigger_id`
+/// (`deliveries`: the step each advice reached it, its bytes), rolled out
+/// from the trigger's fork as [`label_trigger`] rolls out a candidate.
+pub fn delivered_score(
+    ctl: &Controller,
+    world: &World,
+    motor: MotorCommand,
+    now_us: u64,
+    trigger_id: u32,
+    deliveries: &[(u64, Vec<u8>)],
+) -> Option<f32> {
+    let d: Vec<(u64, &[u8])> = deliveries.iter().map(|(t, b)| (*t, b.as_slice())).collect();
+    rollout(ctl.clone(), world.clone(), motor, now_us, &d, trigger_id).map(|h| score(&h))
 }
 
 /// Rolls out every candidate answer to `trigger` (see the module docs).
@@ -139,13 +171,13 @@ pub fn label_trigger(
     opts: &OracleOptions,
 ) -> Option<OracleLabel> {
     let rules = LabelRules::default();
-    let none = rollout(ctl.clone(), world.clone(), motor, now_us, None, opts.delay_ms, trigger.id)?;
+    let none = rollout(ctl.clone(), world.clone(), motor, now_us, &[], trigger.id)?;
+    let at = delivery_us(now_us, opts.delay_ms);
     let mut out = Vec::new();
     for (i, a) in candidates(trigger).iter().enumerate() {
         let advice = to_advice(trigger, a, ROLLOUT_ADVICE_ID + i as u32, 0, AdviceSource::Llm);
         let bytes = encode_to_vec(&Message::Advice(advice.clone())).ok()?;
-        let Some(h) = rollout(ctl.clone(), world.clone(), motor, now_us, Some(&bytes), opts.delay_ms, trigger.id)
-        else {
+        let Some(h) = rollout(ctl.clone(), world.clone(), motor, now_us, &[(at, &bytes)], trigger.id) else {
             continue;
         };
         out.push(Candidate { advice: describe(&advice), answer: a.text(), score: score(&h), good: label(&h, &rules) });
@@ -157,6 +189,7 @@ pub fn label_trigger(
         best_score: best.score,
         no_advice_score: score(&none),
         tolerance: opts.tolerance,
+        model_delivered: None,
     })
 }
 
@@ -277,5 +310,21 @@ mod tests {
         assert!(s("left") > s("right"), "{l:#?}");
         assert_eq!(l.regret("left"), Some(l.best_score - s("left")));
         assert!(l.candidates.iter().find(|c| c.advice == "forward").is_some_and(|c| !c.good), "{l:#?}");
+
+        // What the robot got: the same answer delivered as the oracle delivers
+        // a candidate scores the same; delivered late, less.
+        let left = candidates(&trigger)
+            .iter()
+            .map(|a| to_advice(&trigger, a, 7, 0, AdviceSource::Llm))
+            .find(|a| describe(a) == "left")
+            .unwrap();
+        let bytes = encode_to_vec(&Message::Advice(left)).unwrap();
+        let at = |ms| delivery_us(t, ms);
+        let on_time = delivered_score(&ctl, &world, motor, t, trigger.id, &[(at(10), bytes.clone())]).unwrap();
+        assert_eq!(on_time, s("left"));
+        let late = delivered_score(&ctl, &world, motor, t, trigger.id, &[(at(1500), bytes.clone())]).unwrap();
+        assert!(late < on_time, "late {late} on time {on_time}");
+        let nothing = delivered_score(&ctl, &world, motor, t, trigger.id, &[]).unwrap();
+        assert_eq!(nothing, l.no_advice_score);
     }
 }

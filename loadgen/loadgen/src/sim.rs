@@ -31,7 +31,7 @@ use hybridnav_sim::{
     EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
 };
 use serde::Serialize;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -559,6 +559,9 @@ struct Rig<'o> {
     recorder: Option<Recorder>,
     g: Gathered,
     forks: Vec<Fork>,
+    /// With the oracle: per trigger, every advice the controller received for
+    /// it (the step it arrived, its frame), for the model's delivered score.
+    deliveries: HashMap<u32, Vec<(u64, Vec<u8>)>>,
 }
 
 impl Rig<'_> {
@@ -572,6 +575,11 @@ impl Rig<'_> {
             self.ctl.receive(&f);
             if let Some(r) = self.recorder.as_mut() {
                 r.record(Direction::PiToMcu, due.min(next_us), &f)?;
+            }
+            if self.o.oracle.is_some() {
+                for id in advice_trigger_ids(&f) {
+                    self.deliveries.entry(id).or_default().push((next_us, f.clone()));
+                }
             }
         }
         Ok(())
@@ -731,7 +739,13 @@ impl Rig<'_> {
     fn label_forks(&mut self) {
         let (Some(opts), Some(s)) = (&self.o.oracle, self.services.as_mut()) else { return };
         for f in self.forks.drain(..) {
-            if let Some(l) = oracle::label_trigger(&f.ctl, &f.world, f.motor, f.now_us, &f.trigger, opts) {
+            if let Some(mut l) = oracle::label_trigger(&f.ctl, &f.world, f.motor, f.now_us, &f.trigger, opts) {
+                if s.link.decisions.model_answered(f.trigger.id) {
+                    // What reached the controller, if anything did: an answer
+                    // still on its way when the run ended never helped.
+                    let d = self.deliveries.get(&f.trigger.id).map_or(&[][..], Vec::as_slice);
+                    l.model_delivered = oracle::delivered_score(&f.ctl, &f.world, f.motor, f.now_us, f.trigger.id, d);
+                }
                 s.link.decisions.oracle(f.trigger.id, l);
             }
         }
@@ -746,6 +760,19 @@ impl Rig<'_> {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
+}
+
+/// The trigger ids of the Advice messages in a frame (a frame that does not
+/// decode has none: the controller counts it, the oracle has nothing to
+/// replay).
+fn advice_trigger_ids(frame: &[u8]) -> Vec<u32> {
+    let mut d: hybridnav_protocol::Decoder = hybridnav_protocol::Decoder::new();
+    d.feed(frame)
+        .filter_map(|m| match m {
+            Ok(hybridnav_protocol::Message::Advice(a)) => Some(a.trigger_id),
+            _ => None,
+        })
+        .collect()
 }
 
 fn report_of(
@@ -834,7 +861,16 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
         r.attach_map(&o.map)?;
         r.map(&grid)?;
     }
-    let mut rig = Rig { o, world, ctl, services, recorder, g: Gathered::default(), forks: Vec::new() };
+    let mut rig = Rig {
+        o,
+        world,
+        ctl,
+        services,
+        recorder,
+        g: Gathered::default(),
+        forks: Vec::new(),
+        deliveries: HashMap::new(),
+    };
     let total = o.train_episodes + o.episodes;
     let bar = progress_bar(o, total);
     for ep in 0..total {
