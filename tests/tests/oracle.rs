@@ -1,30 +1,44 @@
 //! The advice oracle end to end: a simulated run with the real services (the
 //! rule-based advisor answering) labels every trigger with counterfactual
-//! rollouts of every candidate answer.
+//! rollouts of every candidate answer; with the model answering, the
+//! triggers it answered are also scored as the robot got them.
 
 use hybridnav_e2e::{exclusive, require_binaries, root};
 use std::process::Command;
 
-#[test]
-fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
-    let _x = exclusive();
-    require_binaries();
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("decisions.jsonl");
-    let report = tmp.path().join("r.json");
-    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
-    let run = Command::new(&loadgen)
+/// `loadgen sim --oracle` on barn_241 (seed 3) with `method`, `scenario` and
+/// `episodes`, writing `dir/decisions.jsonl`: its decision records, and its
+/// report.
+fn labelled_run(
+    dir: &std::path::Path,
+    method: &str,
+    scenario: &str,
+    episodes: &str,
+) -> (Vec<serde_json::Value>, serde_json::Value) {
+    let out = dir.join("decisions.jsonl");
+    let report = dir.join("r.json");
+    let run = Command::new(hybridnav_harness::default_bin_dir().join("loadgen"))
         .current_dir(root())
-        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", "dynamic"])
-        .args(["--method", "q-rules", "--episodes", "2", "--seed", "3", "--oracle", "--decisions"])
+        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", scenario])
+        .args(["--method", method, "--episodes", episodes, "--seed", "3", "--oracle", "--decisions"])
         .arg(&out)
         .arg("--report-json")
         .arg(&report)
         .output()
         .unwrap();
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
-    let lines: Vec<serde_json::Value> =
-        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines = std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    (lines, serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap())
+}
+
+#[test]
+fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
+    let _x = exclusive();
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let (lines, r) = labelled_run(tmp.path(), "q-rules", "dynamic", "2");
+    let out = tmp.path().join("decisions.jsonl");
+    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
     assert!(lines.len() >= 3, "too few triggers to check: {}", lines.len());
     let mut labelled = 0;
     for d in &lines {
@@ -58,7 +72,6 @@ fn every_trigger_of_a_simulated_run_is_labelled_by_the_oracle() {
     for (s, n) in &per {
         assert!(text.lines().any(|l| l.starts_with(&format!("| {s} | {n} |"))), "{s}: {n} labelled, not in\n{text}");
     }
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     let by = r["advice_by_situation"].as_object().unwrap();
     assert!(by.values().any(|s| s["oracle"]["rules"]["n"].as_u64().unwrap_or(0) > 0), "{r}");
 }
@@ -73,18 +86,7 @@ fn the_triggers_the_model_answered_are_scored_as_the_robot_got_them() {
     let _x = exclusive();
     require_binaries();
     let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("decisions.jsonl");
-    let loadgen = hybridnav_harness::default_bin_dir().join("loadgen");
-    let run = Command::new(&loadgen)
-        .current_dir(root())
-        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", "static"])
-        .args(["--method", "q-llm", "--episodes", "1", "--seed", "3", "--oracle", "--decisions"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
-    let lines: Vec<serde_json::Value> =
-        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (lines, _) = labelled_run(tmp.path(), "q-llm", "static", "1");
     let labelled: Vec<&serde_json::Value> = lines.iter().filter(|d| d["oracle"].is_object()).collect();
     let answered = labelled.iter().filter(|d| d["model_advice"].is_string()).count();
     assert!(answered >= 3, "the model answered {answered} labelled triggers of {}: too few to check", lines.len());
