@@ -247,17 +247,22 @@ fn same_dir(a: &Path, b: &Path) -> bool {
     }
 }
 
+/// Where a run writes `cell`'s (`q-llm/static`) decisions of one `part`: a
+/// measured map's stem, `training` (store filling) or `calibration`.
+fn decisions_file(run: &Path, cell: &str, part: &str) -> PathBuf {
+    run.join("decisions").join(format!("{}-{part}.jsonl", cell.replace('/', "-")))
+}
+
 /// The labelled training-map decisions of `cell` (`q-llm/static`) in earlier
 /// runs' `folders` (`--calibration-from`): each folder's
 /// `decisions/<cell>-training.jsonl` and `<cell>-calibration.jsonl`, where
 /// they exist. No other file is read, so no measured map's decision reaches a
 /// calibration.
 fn prior_decisions(folders: &[PathBuf], cell: &str) -> anyhow::Result<Vec<crate::decisions::DecisionRecord>> {
-    let stem = cell.replace('/', "-");
     let mut out = Vec::new();
     for d in folders {
         for part in ["training", "calibration"] {
-            let f = d.join("decisions").join(format!("{stem}-{part}.jsonl"));
+            let f = decisions_file(d, cell, part);
             if f.is_file() {
                 out.extend(crate::decisions::read_jsonl(&f)?);
             }
@@ -709,7 +714,7 @@ impl Plan {
         if c.final_latency_us.0 > 0 {
             self.fill_latency_ms.insert(cell.to_string(), c.final_latency_us.0 / 1000);
         }
-        write_jsonl(&self.a.out.join(format!("decisions/{}-training.jsonl", cell.replace('/', "-"))), &decisions)?;
+        write_jsonl(&decisions_file(&self.a.out, cell, "training"), &decisions)?;
         self.fill_answers.insert(cell.to_string(), answer_tally(&decisions));
         if v.oracle_examples {
             let n = import_oracle_examples(work, &decisions)?;
@@ -730,10 +735,7 @@ impl Plan {
         if n > 0 {
             self.say(format!("{cell}: calibrating, {n} episodes per training map"));
             decisions = self.training_runs(v, scenario, trained, work, n, 2500, true)?.0;
-            write_jsonl(
-                &self.a.out.join(format!("decisions/{}-calibration.jsonl", cell.replace('/', "-"))),
-                &decisions,
-            )?;
+            write_jsonl(&decisions_file(&self.a.out, cell, "calibration"), &decisions)?;
         }
         let prior = prior_decisions(&self.a.calibration_from, cell)?;
         if !self.a.calibration_from.is_empty() {
@@ -783,8 +785,7 @@ impl Plan {
             plot::trajectories(&p, &run.grid, start, goal, &run.traces, &title)?;
         }
         if !run.decisions.is_empty() {
-            let p = self.a.out.join(format!("decisions/{}-{m}.jsonl", cell.replace('/', "-")));
-            write_jsonl(&p, &run.decisions)?;
+            write_jsonl(&decisions_file(&self.a.out, cell, &m), &run.decisions)?;
         }
         for (index, e) in run.report.per_episode.iter().enumerate() {
             self.rows.push(Row { cell: v.name.clone(), scenario, map: m.clone(), index, episode: e.clone() });

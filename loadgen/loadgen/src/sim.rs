@@ -12,7 +12,7 @@
 
 use crate::decisions::{DecisionRecord, SituationSummary};
 use crate::latency::{Latencies, LatencySummary};
-use crate::link::{LinkStats, McuLink, Recorder, sim_pose};
+use crate::link::{LinkStats, McuLink, Recorder, advice_in, sim_pose};
 use crate::oracle::{self, OracleOptions};
 use anyhow::{Context, bail};
 use hybridnav_capture::Direction;
@@ -577,8 +577,10 @@ impl Rig<'_> {
                 r.record(Direction::PiToMcu, due.min(next_us), &f)?;
             }
             if self.o.oracle.is_some() {
-                for id in advice_trigger_ids(&f) {
-                    self.deliveries.entry(id).or_default().push((next_us, f.clone()));
+                // A frame that does not decode carries no advice: the controller
+                // counts it, the oracle has nothing to replay.
+                for a in advice_in(&mut hybridnav_protocol::Decoder::new(), &f) {
+                    self.deliveries.entry(a.trigger_id).or_default().push((next_us, f.clone()));
                 }
             }
         }
@@ -760,19 +762,6 @@ impl Rig<'_> {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
-}
-
-/// The trigger ids of the Advice messages in a frame (a frame that does not
-/// decode has none: the controller counts it, the oracle has nothing to
-/// replay).
-fn advice_trigger_ids(frame: &[u8]) -> Vec<u32> {
-    let mut d: hybridnav_protocol::Decoder = hybridnav_protocol::Decoder::new();
-    d.feed(frame)
-        .filter_map(|m| match m {
-            Ok(hybridnav_protocol::Message::Advice(a)) => Some(a.trigger_id),
-            _ => None,
-        })
-        .collect()
 }
 
 fn report_of(
