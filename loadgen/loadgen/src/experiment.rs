@@ -136,8 +136,11 @@ pub struct ExperimentArgs {
     /// candidate delivered right after the trigger, as the rules' answers
     /// arrive) or `delivered` (what the robot got: late by the model's
     /// latency, after the rules' provisional answer in anytime situations;
-    /// needs labels with a delivered score, which `--oracle` runs write).
-    #[arg(long, value_enum, default_value_t = ModelScore::Content)]
+    /// needs labels with a delivered score, which every calibration run
+    /// writes). Default `delivered`: the content score gave the model
+    /// answers that arrive too late to count (docs/experiment.md, *Scored as
+    /// the robot got it*).
+    #[arg(long, value_enum, default_value_t = ModelScore::Delivered)]
     calibration_score: ModelScore,
     /// Q+LLM with one lever removed at a time (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
@@ -1464,6 +1467,27 @@ mod tests {
         let err = |extra: &[&str]| args(extra).check().unwrap_err().to_string();
         assert!(err(&["--calibration-from", "/nonexistent/run"]).contains("no decisions/ folder"));
         assert!(err(&["--calibration-from", &from, "--out", &from]).contains("counted twice"));
+    }
+
+    /// `make experiment` calibrates on the committed labels (`LABELS` in the
+    /// Makefile) with the delivered score: the folders must pass the
+    /// arguments' check and hold the Q+LLM cells' labels with that score, or
+    /// the full run would calibrate on less than it says.
+    #[test]
+    fn make_experiment_calibrates_on_committed_labels_scored_as_delivered() {
+        assert_eq!(args(&[]).calibration_score, ModelScore::Delivered);
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let makefile = std::fs::read_to_string(root.join("Makefile")).unwrap();
+        let labels = makefile.lines().find_map(|l| l.strip_prefix("LABELS ?= ")).expect("LABELS in the Makefile");
+        assert!(makefile.contains("--calibration-from $(LABELS)"), "make experiment passes LABELS");
+        let folders: Vec<PathBuf> = labels.split(',').map(|d| root.join(d.trim())).collect();
+        assert_eq!(folders.len(), 2);
+        let joined = folders.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(",");
+        assert!(args(&["--calibration-from", &joined]).check().is_ok());
+        let dynamic = prior_decisions(&folders, "q-llm/dynamic").unwrap();
+        let delivered = dynamic.iter().filter(|d| d.oracle.as_ref().is_some_and(|o| o.model_delivered.is_some()));
+        assert!(delivered.count() >= 100, "the dynamic labels carry delivered scores");
+        assert!(!prior_decisions(&folders, "q-llm/static").unwrap().is_empty());
     }
 
     #[test]
