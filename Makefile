@@ -58,12 +58,8 @@ demo: deps model build
 	$(BIN)/loadgen demo --out out/demo
 
 # The full profile of docs/results/ (see docs/experiment.md for the command it runs).
-# The calibration adds two earlier runs' labelled training-map decisions
-# (SmolLM2-135M, the current prompts, barn-dev's training maps; stale once any
-# of those change: docs/experiment.md, *Scored as the robot got it*).
-LABELS ?= docs/results/s26-delivered-labels/s27-s21,docs/results/s26-delivered-labels/s27-s2
 experiment: deps model build
-	$(BIN)/loadgen experiment --out out/experiment --oracle --calibration-from $(LABELS) --ablations rules-delayed,no-anytime,permanent-params,no-facts,reward-labels,empty-store,no-calibration --ablation-episodes 4 --curve-episodes 60
+	$(BIN)/loadgen experiment --out out/experiment --oracle --ablations rules-delayed,no-anytime,permanent-params,no-facts,reward-labels,empty-store,no-calibration --ablation-episodes 4 --curve-episodes 60
 
 experiment-quick: deps model build
 	$(BIN)/loadgen experiment --quick --out out/experiment-quick

@@ -1469,27 +1469,6 @@ mod tests {
         assert!(err(&["--calibration-from", &from, "--out", &from]).contains("counted twice"));
     }
 
-    /// `make experiment` calibrates on the committed labels (`LABELS` in the
-    /// Makefile) with the delivered score: the folders must pass the
-    /// arguments' check and hold the Q+LLM cells' labels with that score, or
-    /// the full run would calibrate on less than it says.
-    #[test]
-    fn make_experiment_calibrates_on_committed_labels_scored_as_delivered() {
-        assert_eq!(args(&[]).calibration_score, ModelScore::Delivered);
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        let makefile = std::fs::read_to_string(root.join("Makefile")).unwrap();
-        let labels = makefile.lines().find_map(|l| l.strip_prefix("LABELS ?= ")).expect("LABELS in the Makefile");
-        assert!(makefile.contains("--calibration-from $(LABELS)"), "make experiment passes LABELS");
-        let folders: Vec<PathBuf> = labels.split(',').map(|d| root.join(d.trim())).collect();
-        assert_eq!(folders.len(), 2);
-        let joined = folders.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(",");
-        assert!(args(&["--calibration-from", &joined]).check().is_ok());
-        let dynamic = prior_decisions(&folders, "q-llm/dynamic").unwrap();
-        let delivered = dynamic.iter().filter(|d| d.oracle.as_ref().is_some_and(|o| o.model_delivered.is_some()));
-        assert!(delivered.count() >= 100, "the dynamic labels carry delivered scores");
-        assert!(!prior_decisions(&folders, "q-llm/static").unwrap().is_empty());
-    }
-
     #[test]
     fn the_store_filling_runs_report_who_answered_and_why_the_model_did_not() {
         let rec = |source: Option<&str>, reason: Option<&str>| {
