@@ -21,6 +21,7 @@ import json
 import random
 import sys
 
+
 def load(paths, cells):
     d = {}
     for r, path in enumerate(paths):
@@ -68,14 +69,13 @@ def main(paths, base):
                                                            (o == "collision") - (o2 == "collision")))
             if not blocks:
                 continue
-            blocks = [blocks[key] for key in sorted(blocks)]
-            n = sum(len(x) for x in blocks)
-            out = [interval(rng, blocks, k) for k in (0, 1)]
+            keys = sorted(blocks)
+            n = sum(len(x) for x in blocks.values())
+            out = [interval(rng, [blocks[key] for key in keys], k) for k in (0, 1)]
             print(f"{scenario:7} {a} - {b}: pairs {n}  success {out[0]}  collision {out[1]}")
             runs = {}
-            for (r, c, s, m, i), o in d.items():
-                if c == a and s == scenario and (r, b, s, m, i) in d:
-                    runs.setdefault(r, []).append((o == "success") - (d[(r, b, s, m, i)] == "success"))
+            for (r, _), pairs in sorted(blocks.items()):
+                runs.setdefault(r, []).extend(x[0] for x in pairs)
             print(f"{'':7}   success per run: "
                   + " ".join(f"{100 * sum(v) / len(v):+.0f}" for _, v in sorted(runs.items())))
 
