@@ -69,9 +69,9 @@ def main(paths, base):
                                                            (o == "collision") - (o2 == "collision")))
             if not blocks:
                 continue
-            keys = sorted(blocks)
-            n = sum(len(x) for x in blocks.values())
-            out = [interval(rng, [blocks[key] for key in keys], k) for k in (0, 1)]
+            ordered = [blocks[key] for key in sorted(blocks)]
+            n = sum(len(x) for x in ordered)
+            out = [interval(rng, ordered, k) for k in (0, 1)]
             print(f"{scenario:7} {a} - {b}: pairs {n}  success {out[0]}  collision {out[1]}")
             runs = {}
             for (r, _), pairs in sorted(blocks.items()):
