@@ -1438,6 +1438,15 @@ mod tests {
         Cli::try_parse_from([&["experiment"], extra].concat()).unwrap().a
     }
 
+    /// The calibration scores the model's answers as the robot got them
+    /// unless told otherwise (docs/experiment.md, *Sixteen seeds, and the
+    /// delivered score made the default*); `content` stays selectable.
+    #[test]
+    fn the_calibration_scores_answers_as_delivered_by_default() {
+        assert_eq!(args(&[]).calibration_score, ModelScore::Delivered);
+        assert_eq!(args(&["--calibration-score", "content"]).calibration_score, ModelScore::Content);
+    }
+
     #[test]
     fn earlier_runs_give_the_calibration_their_training_map_decisions_of_the_same_cell_only() {
         let dir = tempfile::tempdir().unwrap();
