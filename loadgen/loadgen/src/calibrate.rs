@@ -62,15 +62,22 @@ pub struct Calibration {
     /// The threshold is [`MARGIN_NEVER`] because the model was too slow to
     /// be judged ([`too_slow`]), not because its answers lost.
     pub too_slow: bool,
+    /// The leave-one-map-out test ([`Rule::LeaveOneMapOut`]), where the
+    /// rule asked for it and the decisions it was chosen on kept the model.
+    pub held_out: Option<HeldOut>,
 }
 
 impl Calibration {
     /// The threshold in the results' words: "never" (the rules always), the
     /// margin, "too few labels" (the configured `llm.min_margin` stays), or
-    /// "never (late a of b)" when the model was too slow to be judged.
+    /// "never (late a of b)" when the model was too slow to be judged, or
+    /// "never (held out g on k)" where a threshold gained only on the maps
+    /// it was chosen on ([`Rule::LeaveOneMapOut`]).
     pub fn threshold_words(&self) -> String {
         if self.too_slow {
             format!("never (late {} of {})", self.late, self.late + self.in_time)
+        } else if let Some(h) = self.held_out.filter(|h| !h.gains) {
+            format!("never (held out {:+.2} on {})", h.gain, h.kept)
         } else {
             threshold_words(self.threshold)
         }
@@ -116,33 +123,166 @@ pub fn too_slow(anytime: bool, late: usize, in_time: usize, min_kept: usize) -> 
     !anytime && late >= min_kept && late > in_time
 }
 
+/// Which labelled decisions a threshold must gain on to stand
+/// (`--calibration-rule`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Rule {
+    /// Those it was chosen on: the decisions it keeps gain clearly.
+    #[default]
+    InSample,
+    /// Also those it was not chosen on: for each training map, the threshold
+    /// chosen on the other maps' decisions is applied to that map's, and the
+    /// decisions so kept, pooled over the maps, must gain clearly too
+    /// ([`clearly_gains`], at least `min_kept` of them); else the rules
+    /// answer. The best of many thresholds on a few labels gains on those
+    /// labels by chance (docs/experiment.md, *Eight seeds on the worlds never
+    /// seen*: the kept training-map gain predicted nothing on other worlds);
+    /// a choice that also gains where it was not made is selection that
+    /// generalises, at least across the training maps.
+    LeaveOneMapOut,
+}
+
+/// What a threshold chosen without a map's decisions kept of them, pooled
+/// over the training maps ([`Rule::LeaveOneMapOut`]).
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct HeldOut {
+    /// Maps (folds) with labelled decisions.
+    pub maps: usize,
+    /// Decisions kept for the model by the threshold chosen on the others.
+    pub kept: usize,
+    /// Their total gain.
+    pub gain: f32,
+    /// They gain clearly ([`clearly_gains`], at least `min_kept`).
+    pub gains: bool,
+}
+
+/// Every record's fold for [`Rule::LeaveOneMapOut`]: its `map` where it has
+/// one, else the run segment it is in — decision files of runs that did not
+/// name the map restart their trigger ids at 1 with every map.
+fn fold_keys(records: &[DecisionRecord]) -> Vec<String> {
+    let mut segment = 0usize;
+    let mut last_id = 0u32;
+    records
+        .iter()
+        .map(|r| {
+            if r.trigger_id <= last_id {
+                segment += 1;
+            }
+            last_id = r.trigger_id;
+            r.map.clone().unwrap_or_else(|| format!("segment {segment}"))
+        })
+        .collect()
+}
+
+/// One labelled decision: the model's margin (none for a generated answer),
+/// its gain over the rules, its fold.
+#[derive(Debug, Clone, Copy)]
+struct Labelled {
+    margin: Option<f32>,
+    gain: f32,
+    fold: usize,
+}
+
+/// Every record's label, where it is one (both answers scored as `how`
+/// says): the model's margin, its gain over the rules, its fold.
+fn labels(records: &[DecisionRecord], how: ModelScore) -> Vec<Option<Labelled>> {
+    let mut fold_of: BTreeMap<String, usize> = BTreeMap::new();
+    records
+        .iter()
+        .zip(fold_keys(records))
+        .map(|(r, key)| {
+            let (Some(rules), Some(model)) = (r.regrets().0, r.model_regret(how)) else { return None };
+            let next = fold_of.len();
+            let fold = *fold_of.entry(key).or_insert(next);
+            Some(Labelled { margin: r.model_margin, gain: rules - model, fold })
+        })
+        .collect()
+}
+
+/// The threshold for `rows` (at least `min_kept` of them), the decisions it
+/// keeps and their gain: scored answers, the margin above which following
+/// the model gained the most among those whose kept decisions gain clearly;
+/// generated ones, all or nothing. [`MARGIN_NEVER`] keeps none.
+fn choose(rows: &[Labelled], min_kept: usize) -> (f32, usize, f32) {
+    if rows.iter().all(|r| r.margin.is_some()) {
+        let mut rows = rows.to_vec();
+        rows.sort_by(|a, b| b.margin.unwrap_or(0.0).total_cmp(&a.margin.unwrap_or(0.0)));
+        let gains: Vec<f32> = rows.iter().map(|r| r.gain).collect();
+        let mut best = (MARGIN_NEVER, 0usize, 0.0f32);
+        let mut acc = 0.0f32;
+        for (i, r) in rows.iter().enumerate() {
+            acc += r.gain;
+            let next_differs = rows.get(i + 1).is_none_or(|nx| nx.margin != r.margin);
+            if i + 1 >= min_kept && next_differs && acc > best.2 && clearly_gains(&gains[..=i]) {
+                best = (r.margin.unwrap_or(0.0), i + 1, acc);
+            }
+        }
+        best
+    } else {
+        let gains: Vec<f32> = rows.iter().map(|r| r.gain).collect();
+        if clearly_gains(&gains) { (0.0, rows.len(), gains.iter().sum()) } else { (MARGIN_NEVER, 0, 0.0) }
+    }
+}
+
+/// Whether a threshold `theta` from [`choose`] keeps a decision for the model.
+fn keeps(theta: f32, r: &Labelled) -> bool {
+    theta < MARGIN_NEVER && r.margin.unwrap_or(0.0) >= theta
+}
+
+/// [`Rule::LeaveOneMapOut`]'s test of `rows`: each fold's decisions under
+/// the threshold [`choose`] picks on the other folds' (none kept where
+/// those are fewer than `min_kept`).
+fn held_out(rows: &[Labelled], min_kept: usize) -> HeldOut {
+    let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+    folds.sort_unstable();
+    folds.dedup();
+    let mut kept = Vec::new();
+    for &f in &folds {
+        let others: Vec<Labelled> = rows.iter().filter(|r| r.fold != f).copied().collect();
+        if others.len() < min_kept {
+            continue;
+        }
+        let (theta, _, _) = choose(&others, min_kept);
+        kept.extend(rows.iter().filter(|r| r.fold == f && keeps(theta, r)).map(|r| r.gain));
+    }
+    HeldOut {
+        maps: folds.len(),
+        kept: kept.len(),
+        gain: kept.iter().sum(),
+        gains: kept.len() >= min_kept && clearly_gains(&kept),
+    }
+}
+
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions or requests to the
 /// model; `anytime` names the situations answered anytime (`llm.anytime`).
 /// The model's answers are scored as `how` says ([`ModelScore::Content`]:
 /// its candidate's rollout; [`ModelScore::Delivered`]: as the robot got
-/// them, late by their latency).
+/// them, late by their latency); `rule` says what a threshold must also
+/// gain on ([`Rule`]).
 pub fn calibrate_by(
     records: &[DecisionRecord],
     min_kept: usize,
     situations: &[Situation],
     anytime: &[String],
     how: ModelScore,
+    rule: Rule,
 ) -> Vec<Calibration> {
-    let mut by: BTreeMap<String, Vec<(Option<f32>, f32)>> =
+    let mut by: BTreeMap<String, Vec<Labelled>> =
         situations.iter().map(|s| (s.name().to_string(), Vec::new())).collect();
     let mut overrides: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     let mut asked: BTreeMap<String, (usize, usize)> = BTreeMap::new();
-    for r in records {
+    for (r, label) in records.iter().zip(labels(records, how)) {
         let late = matches!(r.fallback_reason.as_deref(), Some("deadline" | "expired"));
         if late || r.model_advice.is_some() {
             let a = asked.entry(r.situation.clone()).or_default();
             a.0 += usize::from(r.model_advice.is_some());
             a.1 += usize::from(late);
         }
-        let (Some(rules), Some(model)) = (r.regrets().0, r.model_regret(how)) else { continue };
-        let gain = rules - model;
-        by.entry(r.situation.clone()).or_default().push((r.model_margin, gain));
+        let Some(label) = label else { continue };
+        let gain = label.gain;
+        by.entry(r.situation.clone()).or_default().push(label);
         if r.model_advice != r.rules_advice {
             let o = overrides.entry(r.situation.clone()).or_default();
             o.0 += 1;
@@ -153,32 +293,23 @@ pub fn calibrate_by(
         by.entry(situation.clone()).or_default();
     }
     by.into_iter()
-        .map(|(situation, mut rows)| {
+        .map(|(situation, rows)| {
             let n = rows.len();
-            let total: f32 = rows.iter().map(|r| r.1).sum();
+            let total: f32 = rows.iter().map(|r| r.gain).sum();
             let (in_time, late) = asked.get(&situation).copied().unwrap_or((0, 0));
             let slow = n < min_kept && too_slow(anytime.contains(&situation), late, in_time, min_kept);
+            let mut held = None;
             let (threshold, kept, kept_gain) = if slow {
                 (Some(MARGIN_NEVER), 0, 0.0)
             } else if n < min_kept {
                 (None, 0, 0.0)
-            } else if rows.iter().all(|r| r.0.is_some()) {
-                rows.sort_by(|a, b| b.0.unwrap_or(0.0).total_cmp(&a.0.unwrap_or(0.0)));
-                let gains: Vec<f32> = rows.iter().map(|r| r.1).collect();
-                let mut best = (Some(MARGIN_NEVER), 0usize, 0.0f32);
-                let mut acc = 0.0f32;
-                for (i, (m, g)) in rows.iter().enumerate() {
-                    acc += g;
-                    let next_differs = rows.get(i + 1).is_none_or(|nx| nx.0 != *m);
-                    if i + 1 >= min_kept && next_differs && acc > best.2 && clearly_gains(&gains[..=i]) {
-                        best = (Some(m.unwrap_or(0.0)), i + 1, acc);
-                    }
-                }
-                best
-            } else if clearly_gains(&rows.iter().map(|r| r.1).collect::<Vec<_>>()) {
-                (Some(0.0), n, total)
             } else {
-                (Some(MARGIN_NEVER), 0, 0.0)
+                let (theta, kept, gain) = choose(&rows, min_kept);
+                held = (rule == Rule::LeaveOneMapOut && theta < MARGIN_NEVER).then(|| held_out(&rows, min_kept));
+                match held {
+                    Some(h) if !h.gains => (Some(MARGIN_NEVER), 0, 0.0),
+                    _ => (Some(theta), kept, gain),
+                }
             };
             let (o, h) = overrides.get(&situation).copied().unwrap_or((0, 0));
             Calibration {
@@ -193,7 +324,59 @@ pub fn calibrate_by(
                 in_time,
                 late,
                 too_slow: slow,
+                held_out: held,
             }
+        })
+        .collect()
+}
+
+/// One kind of override: where the rules answered `rules`, the model
+/// answered `model` ([`by_answer`]).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct AnswerPair {
+    /// Situation name.
+    pub situation: String,
+    /// The rules' answer.
+    pub rules: String,
+    /// The model's.
+    pub model: String,
+    /// Labelled decisions where the two answered so.
+    pub decisions: usize,
+    /// Mean gain of the model's answer over the rules'.
+    pub mean_gain: f32,
+    /// They gain clearly ([`clearly_gains`]): in sample, the model would
+    /// be kept for this pair.
+    pub in_sample: bool,
+    /// Each training map's decisions of the pair, kept where the other
+    /// maps' gain clearly ([`Rule::LeaveOneMapOut`]).
+    pub held_out: HeldOut,
+}
+
+/// The model's overrides calibrated answer by answer rather than by margin:
+/// every (situation, rules' answer, model's answer) with at least
+/// `min_kept` labelled decisions, all or nothing, in sample and leave one
+/// map out. A situation whose margin keeps nothing may still hold one kind
+/// of override that gains on maps it was not chosen on (docs/experiment.md,
+/// *Sixteen thousand labels*).
+pub fn by_answer(records: &[DecisionRecord], min_kept: usize, how: ModelScore) -> Vec<AnswerPair> {
+    let mut by: BTreeMap<(String, String, String), Vec<Labelled>> = BTreeMap::new();
+    for (r, label) in records.iter().zip(labels(records, how)) {
+        let (Some(label), Some(rules), Some(model)) = (label, &r.rules_advice, &r.model_advice) else { continue };
+        if rules != model {
+            let key = (r.situation.clone(), rules.clone(), model.clone());
+            by.entry(key).or_default().push(Labelled { margin: None, ..label });
+        }
+    }
+    by.into_iter()
+        .filter(|(_, rows)| rows.len() >= min_kept)
+        .map(|((situation, rules, model), rows)| AnswerPair {
+            situation,
+            rules,
+            model,
+            decisions: rows.len(),
+            mean_gain: rows.iter().map(|r| r.gain).sum::<f32>() / rows.len() as f32,
+            in_sample: choose(&rows, min_kept).0 < MARGIN_NEVER,
+            held_out: held_out(&rows, min_kept),
         })
         .collect()
 }
@@ -224,7 +407,7 @@ mod tests {
     use crate::oracle::{Candidate, OracleLabel};
 
     fn calibrate(records: &[DecisionRecord], min_kept: usize, s: &[Situation], anytime: &[String]) -> Vec<Calibration> {
-        calibrate_by(records, min_kept, s, anytime, ModelScore::Content)
+        calibrate_by(records, min_kept, s, anytime, ModelScore::Content, Rule::InSample)
     }
 
     fn rec(margin: Option<f32>, rules_score: f32, model_score: f32) -> DecisionRecord {
@@ -259,6 +442,7 @@ mod tests {
             fallback_reason: None,
             worker_us: None,
             trigger: None,
+            map: None,
         }
     }
 
@@ -325,11 +509,11 @@ mod tests {
         };
         let rs: Vec<_> = [0.0, 0.1, -0.1, 0.2, 0.05].into_iter().map(late).collect();
         assert_eq!(calibrate(&rs, 5, &[], &[])[0].threshold, Some(0.0), "content alone: the model gains");
-        let c = &calibrate_by(&rs, 5, &[], &[], ModelScore::Delivered)[0];
+        let c = &calibrate_by(&rs, 5, &[], &[], ModelScore::Delivered, Rule::InSample)[0];
         assert_eq!((c.threshold, c.decisions), (Some(MARGIN_NEVER), 5), "{c:?}");
         assert!(c.mean_gain < -0.4, "{c:?}");
         let unlabelled: Vec<_> = (0..5).map(|_| rec(None, 0.0, 1.0)).collect();
-        let c = &calibrate_by(&unlabelled, 5, &[], &[], ModelScore::Delivered)[0];
+        let c = &calibrate_by(&unlabelled, 5, &[], &[], ModelScore::Delivered, Rule::InSample)[0];
         assert_eq!((c.threshold, c.decisions), (None, 0), "no delivered score, no label: {c:?}");
     }
 
@@ -407,5 +591,98 @@ mod tests {
         let margin: Vec<_> = (0..6).map(|_| late(q, "margin")).collect();
         let c = &calibrate(&margin, 5, &[Situation::QTableEnhancement], &[])[0];
         assert_eq!((c.late, c.threshold), (0, None), "{c:?}");
+    }
+
+    /// `rec` on the training map `map`.
+    fn on(map: &str, margin: f32, gain: f32) -> DecisionRecord {
+        DecisionRecord { map: Some(map.into()), ..rec(Some(margin), 0.0, gain) }
+    }
+
+    /// A threshold whose gain comes from one training map, while the
+    /// decisions it keeps on every other map lose, is chosen in sample and
+    /// refused by the leave-one-map-out rule: without that map, the others
+    /// choose nothing or keep their losers.
+    #[test]
+    fn a_threshold_that_gains_only_on_the_map_it_was_chosen_on_gives_way_to_the_rules() {
+        let mut rs: Vec<_> = [3.0, 2.95, 2.9, 2.85, 2.8, 2.75].iter().map(|m| on("a", *m, 1.0)).collect();
+        for map in ["b", "c", "d"] {
+            rs.extend([on(map, 2.99, -0.5), on(map, 2.78, -0.5)]);
+        }
+        let in_sample = &calibrate_by(&rs, 5, &[], &[], ModelScore::Content, Rule::InSample)[0];
+        assert_eq!((in_sample.threshold, in_sample.kept, in_sample.held_out), (Some(2.8), 8, None), "{in_sample:?}");
+        let c = &calibrate_by(&rs, 5, &[], &[], ModelScore::Content, Rule::LeaveOneMapOut)[0];
+        assert_eq!((c.threshold, c.kept), (Some(MARGIN_NEVER), 0), "{c:?}");
+        assert_eq!(c.held_out, Some(HeldOut { maps: 4, kept: 3, gain: -1.5, gains: false }));
+        assert_eq!(c.threshold_words(), "never (held out -1.50 on 3)");
+        let mut m = BTreeMap::new();
+        apply(std::slice::from_ref(c), &mut m);
+        assert_eq!(m.get("high_risk_avoidance"), Some(&MARGIN_NEVER));
+    }
+
+    /// Gains that hold on every map survive the rule: the threshold is the
+    /// in-sample one. A threshold that keeps nothing is not tested.
+    #[test]
+    fn a_gain_on_every_training_map_keeps_its_threshold_out_of_sample() {
+        let mut rs = Vec::new();
+        for map in ["a", "b", "c", "d"] {
+            rs.extend([on(map, 2.0, 0.9), on(map, 2.5, 1.1), on(map, 0.5, -1.0)]);
+        }
+        let in_sample = &calibrate_by(&rs, 5, &[], &[], ModelScore::Content, Rule::InSample)[0];
+        let c = &calibrate_by(&rs, 5, &[], &[], ModelScore::Content, Rule::LeaveOneMapOut)[0];
+        assert_eq!((c.threshold, c.kept), (in_sample.threshold, in_sample.kept));
+        assert_eq!((c.threshold, c.kept), (Some(2.0), 8), "{c:?}");
+        let h = c.held_out.expect("tested");
+        assert_eq!((h.maps, h.kept, h.gains), (4, 8, true), "{h:?}");
+        assert_eq!(c.threshold_words(), "2.00");
+        let losers: Vec<_> = ["a", "b", "c"].iter().flat_map(|m| [on(m, 2.0, -1.0), on(m, 1.0, -0.5)]).collect();
+        let c = &calibrate_by(&losers, 5, &[], &[], ModelScore::Content, Rule::LeaveOneMapOut)[0];
+        assert_eq!((c.threshold, c.held_out), (Some(MARGIN_NEVER), None), "{c:?}");
+    }
+
+    /// Records without a map (files of runs that did not name it) fold by
+    /// the run segment: trigger ids restart at 1 with every map.
+    #[test]
+    fn records_without_a_map_fold_where_their_trigger_ids_restart() {
+        let ids = [1, 2, 5, 1, 3, 1, 1];
+        let mut rs: Vec<_> = ids.iter().map(|id| DecisionRecord { trigger_id: *id, ..rec(None, 0.0, 1.0) }).collect();
+        rs[4].map = Some("barn_1".into());
+        let keys = fold_keys(&rs);
+        assert_eq!(
+            keys,
+            ["segment 0", "segment 0", "segment 0", "segment 1", "barn_1", "segment 2", "segment 3"].map(String::from)
+        );
+    }
+
+    /// Answer by answer: one kind of override that gains on every map is
+    /// found under a margin that keeps nothing, another that gains on one
+    /// map only is found in sample and refused out of it; a kind with too
+    /// few decisions, or where the model agreed with the rules, gets no row.
+    #[test]
+    fn overrides_are_judged_answer_by_answer_on_the_maps_they_were_not_chosen_on() {
+        let with = |mut r: DecisionRecord, model: &str| {
+            r.model_advice = Some(model.into());
+            if let Some(o) = r.oracle.as_mut() {
+                o.candidates[1].advice = model.into();
+            }
+            r
+        };
+        let mut rs = Vec::new();
+        for map in ["a", "b", "c", "d"] {
+            rs.extend([on(map, 0.1, 0.8), on(map, 0.2, 1.2)].map(|r| with(r, "stop")));
+            rs.extend([on(map, 3.0, -4.0), on(map, 2.9, -5.0)].map(|r| with(r, "forward")));
+        }
+        rs.extend((0..6).map(|i| with(on("a", 1.0, 1.0 + i as f32 * 0.1), "right")));
+        rs.extend([on("b", 1.0, -1.0), on("c", 1.0, -1.0)].map(|r| with(r, "right")));
+        rs.extend((0..4).map(|_| with(on("a", 1.0, 5.0), "forward,left")));
+        rs.extend((0..6).map(|_| with(on("b", 1.0, 0.0), "left")));
+        let pairs = by_answer(&rs, 5, ModelScore::Content);
+        let got: Vec<(&str, usize, bool, usize, bool)> = pairs
+            .iter()
+            .map(|p| (p.model.as_str(), p.decisions, p.in_sample, p.held_out.kept, p.held_out.gains))
+            .collect();
+        assert_eq!(got, [("forward", 8, false, 0, false), ("right", 8, true, 2, false), ("stop", 8, true, 8, true)]);
+        assert!(pairs.iter().all(|p| p.rules == "left" && p.situation == "high_risk_avoidance"));
+        let margin = &calibrate_by(&rs, 5, &[], &[], ModelScore::Content, Rule::LeaveOneMapOut)[0];
+        assert_eq!(margin.threshold, Some(MARGIN_NEVER), "by margin the confident losers hide the gain: {margin:?}");
     }
 }

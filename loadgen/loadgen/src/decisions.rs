@@ -90,6 +90,11 @@ pub struct DecisionRecord {
     /// offline: `hybridnav-lora` distils these records).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trigger: Option<Trigger>,
+    /// The map it fired on (the file's stem), where the writer knew it:
+    /// `loadgen experiment` names it in its training-map decisions, which
+    /// the calibration's leave-one-map-out rule folds by.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<String>,
 }
 
 /// Reads a decision file (JSON lines, as `--decisions` writes it); a line
@@ -329,6 +334,7 @@ impl Decisions {
             fallback_reason: None,
             worker_us: None,
             trigger: Some(t.clone()),
+            map: None,
         });
     }
 

@@ -25,7 +25,7 @@
 //! Non-LLM methods are bit-for-bit reproducible from config and seed.
 
 use crate::calibrate::{Calibration, calibrate_by};
-use crate::decisions::ModelScore;
+use crate::decisions::{DecisionRecord, ModelScore};
 use crate::plot::{self, Bar};
 use crate::sim::{self, EpisodeRecord, Method, ScenarioArg, SimOptions, SimReport, SimRun};
 use crate::{service_config, start_goal, write_json, write_jsonl};
@@ -142,6 +142,12 @@ pub struct ExperimentArgs {
     /// the robot got it*).
     #[arg(long, value_enum, default_value_t = ModelScore::Delivered)]
     calibration_score: ModelScore,
+    /// What a calibrated threshold must also gain on: `in-sample` (the
+    /// decisions it was chosen on) or `leave-one-map-out` (also each training
+    /// map's decisions under the threshold chosen on the other maps; else the
+    /// rules answer). docs/experiment.md, *Sixteen thousand labels*.
+    #[arg(long, value_enum, default_value_t = crate::calibrate::Rule::InSample)]
+    calibration_rule: crate::calibrate::Rule,
     /// Q+LLM with one lever removed at a time (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
     ablations: Vec<Ablation>,
@@ -209,7 +215,7 @@ pub struct ExperimentArgs {
 /// fallback, with its reason: `deadline`, `expired`, `margin`, …), or `none`
 /// (no final answer reached the robot; the provisional rules answer of an
 /// anytime situation, if any, was driven).
-fn answer_tally(decisions: &[crate::decisions::DecisionRecord]) -> BTreeMap<String, usize> {
+fn answer_tally(decisions: &[DecisionRecord]) -> BTreeMap<String, usize> {
     let mut tally = BTreeMap::new();
     for d in decisions {
         let key = match (d.answer_source.as_deref(), d.fallback_reason.as_deref()) {
@@ -261,7 +267,7 @@ fn decisions_file(run: &Path, cell: &str, part: &str) -> PathBuf {
 /// `decisions/<cell>-training.jsonl` and `<cell>-calibration.jsonl`, where
 /// they exist. No other file is read, so no measured map's decision reaches a
 /// calibration.
-fn prior_decisions(folders: &[PathBuf], cell: &str) -> anyhow::Result<Vec<crate::decisions::DecisionRecord>> {
+fn prior_decisions(folders: &[PathBuf], cell: &str) -> anyhow::Result<Vec<DecisionRecord>> {
     let mut out = Vec::new();
     for d in folders {
         for part in ["training", "calibration"] {
@@ -752,6 +758,7 @@ impl Plan {
             &self.a.enabled_situations(),
             &v.service.llm.anytime,
             self.a.calibration_score,
+            self.a.calibration_rule,
         );
         crate::calibrate::apply(&cal, &mut v.service.llm.min_margin);
         self.calibrations.insert(cell.to_string(), cal);
@@ -810,7 +817,7 @@ impl Plan {
         episodes: usize,
         seed_base: u64,
         label: bool,
-    ) -> anyhow::Result<(Vec<crate::decisions::DecisionRecord>, Vec<SimReport>)> {
+    ) -> anyhow::Result<(Vec<DecisionRecord>, Vec<SimReport>)> {
         let mut decisions = Vec::new();
         let mut reports = Vec::new();
         for (i, map) in self.a.train_maps.iter().enumerate() {
@@ -825,7 +832,8 @@ impl Plan {
                 oracle: label.then(Default::default),
                 ..self.base(map, scenario, work.to_path_buf())?
             })?;
-            decisions.extend(run.decisions);
+            let m = stem(map);
+            decisions.extend(run.decisions.into_iter().map(|d| DecisionRecord { map: Some(m.clone()), ..d }));
             reports.push(run.report);
         }
         Ok((decisions, reports))
@@ -976,7 +984,7 @@ fn variants(a: &ExperimentArgs, svc: &Config) -> anyhow::Result<Vec<Variant>> {
 
 /// Puts the oracle's best answer of every labelled training decision into the
 /// cell's store (`services/<cell>/rag.sqlite`) as a verified example.
-fn import_oracle_examples(work: &Path, decisions: &[crate::decisions::DecisionRecord]) -> anyhow::Result<usize> {
+fn import_oracle_examples(work: &Path, decisions: &[DecisionRecord]) -> anyhow::Result<usize> {
     let rows: Vec<_> = decisions
         .iter()
         .filter_map(|d| {
@@ -1270,6 +1278,14 @@ fn calibration_md(
              their latency, after the rules' provisional answer in anytime situations.\n"
         );
     }
+    if a.calibration_rule == crate::calibrate::Rule::LeaveOneMapOut {
+        let _ = writeln!(
+            md,
+            "Each threshold tested on the maps it was not chosen on (`--calibration-rule leave-one-map-out`): \
+             \"never (held out g on k)\" where the thresholds chosen without each training map kept k of \
+             that map's decisions for the model, gaining g in all, not clearly.\n"
+        );
+    }
     if !a.calibration_from.is_empty() {
         let folders: Vec<String> = a.calibration_from.iter().map(|d| d.display().to_string()).collect();
         let counts: Vec<String> = prior.iter().map(|(c, n)| format!("{c} {n}")).collect();
@@ -1407,7 +1423,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
             "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
             "store_fill_answers": plan.fill_answers,
-            "calibration_from": a.calibration_from, "calibration_score": a.calibration_score, "calibration_prior_decisions": plan.prior_decisions,
+            "calibration_from": a.calibration_from, "calibration_score": a.calibration_score, "calibration_rule": a.calibration_rule, "calibration_prior_decisions": plan.prior_decisions,
             "wall_time_s": wall_s,
             "runs": plan.reports,
         }),
@@ -1445,6 +1461,11 @@ mod tests {
     fn the_calibration_scores_answers_as_delivered_by_default() {
         assert_eq!(args(&[]).calibration_score, ModelScore::Delivered);
         assert_eq!(args(&["--calibration-score", "content"]).calibration_score, ModelScore::Content);
+        assert_eq!(args(&[]).calibration_rule, crate::calibrate::Rule::InSample);
+        assert_eq!(
+            args(&["--calibration-rule", "leave-one-map-out"]).calibration_rule,
+            crate::calibrate::Rule::LeaveOneMapOut
+        );
     }
 
     #[test]

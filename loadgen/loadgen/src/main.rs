@@ -85,6 +85,16 @@ struct OracleArgs {
     /// `delivered`: as the robot got them).
     #[arg(long, value_enum, default_value_t = decisions::ModelScore::Content)]
     calibration_score: decisions::ModelScore,
+    /// What a threshold must also gain on (`in-sample`, or
+    /// `leave-one-map-out`: each training map under the threshold chosen on
+    /// the others).
+    #[arg(long, value_enum, default_value_t = calibrate::Rule::InSample)]
+    calibration_rule: calibrate::Rule,
+    /// Also the overrides answer by answer (`calibrate::by_answer`): the
+    /// kinds of override (rules' answer, model's answer) that gain in sample
+    /// or on the maps they were not chosen on, with a count of all kinds.
+    #[arg(long)]
+    by_answer: bool,
 }
 
 fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
@@ -103,7 +113,14 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
             "\n| situation | labelled | model ≠ rules | of which better | mean gain | threshold | kept |\n|---|---|---|---|---|---|---|"
         );
         let anytime = hybridnav_config::LlmConfig::default().anytime;
-        for c in calibrate::calibrate_by(&records, calibrate::MIN_KEPT, &[], &anytime, a.calibration_score) {
+        for c in calibrate::calibrate_by(
+            &records,
+            calibrate::MIN_KEPT,
+            &[],
+            &anytime,
+            a.calibration_score,
+            a.calibration_rule,
+        ) {
             let th = c.threshold_words();
             println!(
                 "| {} | {} | {} | {} | {:+.2} | {th} | {} |",
@@ -111,7 +128,46 @@ fn cmd_oracle(a: OracleArgs) -> anyhow::Result<()> {
             );
         }
     }
+    if a.by_answer {
+        print!("{}", answer_pairs_md(&calibrate::by_answer(&records, calibrate::MIN_KEPT, a.calibration_score)));
+    }
     Ok(())
+}
+
+/// The kinds of override that gain in sample or held out, and a count of all.
+fn answer_pairs_md(pairs: &[calibrate::AnswerPair]) -> String {
+    use std::fmt::Write as _;
+    let mut md = String::from(
+        "\n| situation | rules | model | labelled | mean gain | in sample | held out: kept · gain · clearly |\n|---|---|---|---|---|---|---|\n",
+    );
+    for p in pairs.iter().filter(|p| p.in_sample || p.held_out.gains) {
+        let h = p.held_out;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {:+.2} | {} | {} · {:+.1} · {} |",
+            p.situation,
+            p.rules,
+            p.model,
+            p.decisions,
+            p.mean_gain,
+            if p.in_sample { "gains" } else { "no" },
+            h.kept,
+            h.gain,
+            if h.gains { "yes" } else { "no" }
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\n{} kinds of override with at least {} labelled decisions; {} gain in sample, {} held out \
+         ({} decisions, {:+.1} in all).",
+        pairs.len(),
+        calibrate::MIN_KEPT,
+        pairs.iter().filter(|p| p.in_sample).count(),
+        pairs.iter().filter(|p| p.held_out.gains).count(),
+        pairs.iter().filter(|p| p.held_out.gains).map(|p| p.held_out.kept).sum::<usize>(),
+        pairs.iter().filter(|p| p.held_out.gains).map(|p| p.held_out.gain).sum::<f32>()
+    );
+    md
 }
 
 /// Parses `X,Y,THETA`.
