@@ -142,3 +142,42 @@ fn the_committed_labelled_set_reads_back() {
     assert!(text.contains(&format!(", {labelled} oracle-labelled")), "{text}");
     assert!(text.contains("| adaptive_speed |") && text.contains("| threshold |"), "{text}");
 }
+
+/// The pooled training-map labels of docs/experiment.md (*Sixteen thousand
+/// labels*) read back through `loadgen oracle`, and say what the docs say:
+/// "never" the model in every situation with enough labels, under both
+/// calibration rules, while answer by answer some kinds of override gain on
+/// the maps they were not chosen on. Fails if the record format orphans
+/// the committed file, if the calibration lets the model through on them,
+/// or if the leave-one-map-out test can no longer keep anything.
+#[test]
+fn the_pooled_labels_keep_the_rules_in_every_situation() {
+    require_binaries();
+    let tmp = tempfile::tempdir().unwrap();
+    let gz = root().join("docs/results/s32-pooled-labels/labels-static.jsonl.gz");
+    let unzipped = Command::new("gunzip").arg("-c").arg(&gz).output().unwrap();
+    assert!(unzipped.status.success(), "{}: {}", gz.display(), String::from_utf8_lossy(&unzipped.stderr));
+    let file = tmp.path().join("static.jsonl");
+    std::fs::write(&file, &unzipped.stdout).unwrap();
+    let lines = unzipped.stdout.iter().filter(|b| **b == b'\n').count();
+    for rule in ["in-sample", "leave-one-map-out"] {
+        let out = Command::new(hybridnav_harness::default_bin_dir().join("loadgen"))
+            .arg("oracle")
+            .arg(&file)
+            .args(["--calibrate", "--by-answer", "--calibration-score", "delivered", "--calibration-rule", rule])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+        assert!(text.starts_with(&format!("{lines} decisions, {lines} oracle-labelled")), "{text}");
+        let calibration: Vec<&str> = text
+            .lines()
+            .skip_while(|l| !l.starts_with("| situation | labelled | model ≠ rules"))
+            .skip(2)
+            .take_while(|l| l.starts_with("| "))
+            .collect();
+        assert_eq!(calibration.len(), 6, "{text}");
+        assert!(calibration.iter().all(|l| l.contains("| never |")), "{rule}: {calibration:#?}");
+        assert!(text.contains("46 kinds of override") && text.contains(", 3 held out"), "{text}");
+    }
+}
