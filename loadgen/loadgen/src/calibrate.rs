@@ -254,6 +254,32 @@ fn held_out(rows: &[Labelled], min_kept: usize) -> HeldOut {
     }
 }
 
+/// A situation's threshold, what it keeps and the held-out test it passed
+/// or failed.
+struct Judgement {
+    threshold: Option<f32>,
+    kept: usize,
+    kept_gain: f32,
+    held: Option<HeldOut>,
+}
+
+impl Judgement {
+    /// No threshold: too few labels (the configured margin stays).
+    const NONE: Judgement = Judgement { threshold: None, kept: 0, kept_gain: 0.0, held: None };
+}
+
+/// The threshold [`choose`] gives `rows` (at least `min_kept`), refused for
+/// the rules where `rule` tests it on the maps it was not chosen on and it
+/// fails there.
+fn judge(rows: &[Labelled], min_kept: usize, rule: Rule) -> Judgement {
+    let (theta, kept, kept_gain) = choose(rows, min_kept);
+    let held = (rule == Rule::LeaveOneMapOut && theta < MARGIN_NEVER).then(|| held_out(rows, min_kept));
+    match held {
+        Some(h) if !h.gains => Judgement { threshold: Some(MARGIN_NEVER), held, ..Judgement::NONE },
+        _ => Judgement { threshold: Some(theta), kept, kept_gain, held },
+    }
+}
+
 /// Calibrates every situation in `situations` (the ones the cell may ask
 /// in) and every other that has labelled decisions or requests to the
 /// model; `anytime` names the situations answered anytime (`llm.anytime`).
@@ -298,18 +324,12 @@ pub fn calibrate_by(
             let total: f32 = rows.iter().map(|r| r.gain).sum();
             let (in_time, late) = asked.get(&situation).copied().unwrap_or((0, 0));
             let slow = n < min_kept && too_slow(anytime.contains(&situation), late, in_time, min_kept);
-            let mut held = None;
-            let (threshold, kept, kept_gain) = if slow {
-                (Some(MARGIN_NEVER), 0, 0.0)
+            let Judgement { threshold, kept, kept_gain, held } = if slow {
+                Judgement { threshold: Some(MARGIN_NEVER), ..Judgement::NONE }
             } else if n < min_kept {
-                (None, 0, 0.0)
+                Judgement::NONE
             } else {
-                let (theta, kept, gain) = choose(&rows, min_kept);
-                held = (rule == Rule::LeaveOneMapOut && theta < MARGIN_NEVER).then(|| held_out(&rows, min_kept));
-                match held {
-                    Some(h) if !h.gains => (Some(MARGIN_NEVER), 0, 0.0),
-                    _ => (Some(theta), kept, gain),
-                }
+                judge(&rows, min_kept, rule)
             };
             let (o, h) = overrides.get(&situation).copied().unwrap_or((0, 0));
             Calibration {
