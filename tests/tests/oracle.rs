@@ -181,3 +181,28 @@ fn the_pooled_labels_keep_the_rules_in_every_situation() {
         assert!(text.contains("46 kinds of override") && text.contains(", 3 held out"), "{text}");
     }
 }
+
+/// `loadgen sim --oracle-advisor`: every trigger the controller sends is
+/// answered by the oracle (the services still answer, and are counted, but
+/// their answers are not driven). Fails if the oracle's answer is not
+/// computed or not queued for a trigger.
+#[test]
+fn the_oracle_as_the_advisor_answers_every_trigger() {
+    require_binaries();
+    let _x = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("r.json");
+    let run = Command::new(hybridnav_harness::default_bin_dir().join("loadgen"))
+        .current_dir(root())
+        .args(["sim", "--map", "loadgen/maps/barn-dev/barn_241.yaml", "--scenario", "dynamic"])
+        .args(["--method", "q-rules", "--episodes", "2", "--seed", "3", "--oracle-advisor", "--report-json"])
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let (triggers, oracle) = (r["triggers"].as_u64().unwrap(), r["advice_oracle"].as_u64().unwrap());
+    assert!(triggers > 0, "{r:#}");
+    assert_eq!(oracle, triggers, "{r:#}");
+    assert!(r["advice_received"].as_u64().unwrap() > 0, "the services still answer: {r:#}");
+}

@@ -80,6 +80,9 @@ pub fn print_summary(reports: &[&SimReport]) {
         "advice model/fallback/rules",
         reports.iter().map(|r| format!("{} / {} / {}", r.advice_llm, r.advice_fallback, r.advice_rules)).collect(),
     );
+    if reports.iter().any(|r| r.advice_oracle > 0) {
+        row("answered by the oracle", reports.iter().map(|r| r.advice_oracle.to_string()).collect());
+    }
     for (name, path) in [("first answer p50/p99", "trigger_to_advice"), ("final answer p50/p99", "trigger_to_final")] {
         row(
             name,

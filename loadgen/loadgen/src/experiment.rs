@@ -174,6 +174,12 @@ pub struct ExperimentArgs {
     /// Label every trigger of the measured advised cells with the oracle.
     #[arg(long)]
     oracle: bool,
+    /// The measured advised cells' triggers answered by the oracle's best
+    /// candidate instead of their advisor (`loadgen sim --oracle-advisor`):
+    /// with `--methods q-rules` or `dqn-rules`, the most that advice can add
+    /// (docs/experiment.md, *The oracle as the advisor*).
+    #[arg(long)]
+    oracle_advisor: bool,
     /// Smoke profile: one training and one measured map, a few episodes, Q and Q+LLM, static.
     #[arg(long)]
     quick: bool,
@@ -779,6 +785,7 @@ impl Plan {
             service_config: v.service.clone(),
             controller: v.controller,
             oracle: (self.a.oracle && v.method.llm()).then(Default::default),
+            oracle_advisor: self.a.oracle_advisor && v.method.llm(),
             progress: true,
             ..self.base_with(
                 map,
@@ -1127,6 +1134,13 @@ fn setup_md(a: &ExperimentArgs) -> String {
             a.latency_floor_ms
         );
     }
+    if a.oracle_advisor {
+        let _ = writeln!(
+            md,
+            "The advised cells' measured triggers answered by the oracle's best candidate, at the next step, \
+             instead of their advisor (`--oracle-advisor`): the most that advice can add.\n"
+        );
+    }
     md
 }
 
@@ -1423,7 +1437,7 @@ pub fn run(mut a: ExperimentArgs) -> anyhow::Result<()> {
             "cells": cells, "comparisons": cmp, "learning_curve": curve,
             "calibration": plan.calibrations,
             "store_fill_answers": plan.fill_answers,
-            "calibration_from": a.calibration_from, "calibration_score": a.calibration_score, "calibration_rule": a.calibration_rule, "calibration_prior_decisions": plan.prior_decisions,
+            "calibration_from": a.calibration_from, "calibration_score": a.calibration_score, "calibration_rule": a.calibration_rule, "oracle_advisor": a.oracle_advisor, "calibration_prior_decisions": plan.prior_decisions,
             "wall_time_s": wall_s,
             "runs": plan.reports,
         }),

@@ -273,6 +273,11 @@ struct SimArgs {
     /// Oracle: candidates within this much horizon return of the best are acceptable.
     #[arg(long, default_value_t = 0.1)]
     oracle_tolerance: f32,
+    /// Answer every trigger with the oracle's best candidate at the next step
+    /// instead of the services' answer (the ceiling of advice; docs/experiment.md,
+    /// *The oracle as the advisor*). Needs an advised method.
+    #[arg(long)]
+    oracle_advisor: bool,
     /// Write one JSON line per trigger here: situation, the rules' / model's /
     /// driven answers, horizon label and, with --oracle, every candidate's score.
     #[arg(long)]
@@ -408,6 +413,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
         oracle: a
             .oracle
             .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
+        oracle_advisor: a.oracle_advisor,
         controller: hybridnav_firmware::ControllerConfig::default(),
     };
     if (a.oracle || a.decisions.is_some()) && !a.method.llm() {

@@ -27,7 +27,7 @@ use crate::decisions::describe;
 use hybridnav_advice::{Answer, candidates, to_advice};
 use hybridnav_firmware::horizon::{LabelRules, label, score};
 use hybridnav_firmware::{Controller, MotorCommand};
-use hybridnav_protocol::{AdviceSource, Horizon, Message, Trigger, encode_to_vec};
+use hybridnav_protocol::{Advice, AdviceSource, Horizon, Message, Trigger, encode_to_vec};
 use hybridnav_sim::World;
 use serde::{Deserialize, Serialize};
 
@@ -161,6 +161,31 @@ pub fn delivered_score(
     rollout(ctl.clone(), world.clone(), motor, now_us, &d, trigger_id).map(|h| score(&h))
 }
 
+/// Every candidate answer to `trigger` rolled out (see the module docs),
+/// with the advice each was handed over as.
+fn rollouts(
+    ctl: &Controller,
+    world: &World,
+    motor: MotorCommand,
+    now_us: u64,
+    trigger: &Trigger,
+    opts: &OracleOptions,
+) -> Option<Vec<(Candidate, Advice)>> {
+    let rules = LabelRules::default();
+    let at = delivery_us(now_us, opts.delay_ms);
+    let mut out = Vec::new();
+    for (i, a) in candidates(trigger).iter().enumerate() {
+        let advice = to_advice(trigger, a, ROLLOUT_ADVICE_ID + i as u32, 0, AdviceSource::Llm);
+        let bytes = encode_to_vec(&Message::Advice(advice.clone())).ok()?;
+        let Some(h) = rollout(ctl.clone(), world.clone(), motor, now_us, &[(at, &bytes)], trigger.id) else {
+            continue;
+        };
+        let c = Candidate { advice: describe(&advice), answer: a.text(), score: score(&h), good: label(&h, &rules) };
+        out.push((c, advice));
+    }
+    Some(out)
+}
+
 /// Rolls out every candidate answer to `trigger` (see the module docs).
 pub fn label_trigger(
     ctl: &Controller,
@@ -170,18 +195,8 @@ pub fn label_trigger(
     trigger: &Trigger,
     opts: &OracleOptions,
 ) -> Option<OracleLabel> {
-    let rules = LabelRules::default();
     let none = rollout(ctl.clone(), world.clone(), motor, now_us, &[], trigger.id)?;
-    let at = delivery_us(now_us, opts.delay_ms);
-    let mut out = Vec::new();
-    for (i, a) in candidates(trigger).iter().enumerate() {
-        let advice = to_advice(trigger, a, ROLLOUT_ADVICE_ID + i as u32, 0, AdviceSource::Llm);
-        let bytes = encode_to_vec(&Message::Advice(advice.clone())).ok()?;
-        let Some(h) = rollout(ctl.clone(), world.clone(), motor, now_us, &[(at, &bytes)], trigger.id) else {
-            continue;
-        };
-        out.push(Candidate { advice: describe(&advice), answer: a.text(), score: score(&h), good: label(&h, &rules) });
-    }
+    let out: Vec<Candidate> = rollouts(ctl, world, motor, now_us, trigger, opts)?.into_iter().map(|c| c.0).collect();
     let best = out.iter().max_by(|a, b| a.score.total_cmp(&b.score))?.clone();
     Some(OracleLabel {
         candidates: out,
@@ -191,6 +206,25 @@ pub fn label_trigger(
         tolerance: opts.tolerance,
         model_delivered: None,
     })
+}
+
+/// The oracle as the advisor (`loadgen sim --oracle-advisor`): the advice of
+/// the candidate whose rollout scores best, under the advice id `id`. It
+/// has seen the next seconds of this world (the movers, the sensor noise), so
+/// no advisor on the Pi can answer better with these triggers, candidates
+/// and shield; what the robot gains from it is the most that advice can
+/// add. `None` where no candidate rolls out.
+pub fn best_advice(
+    ctl: &Controller,
+    world: &World,
+    motor: MotorCommand,
+    now_us: u64,
+    trigger: &Trigger,
+    id: u32,
+) -> Option<Advice> {
+    let out = rollouts(ctl, world, motor, now_us, trigger, &OracleOptions::default())?;
+    let (_, best) = out.into_iter().max_by(|a, b| a.0.score.total_cmp(&b.0.score))?;
+    Some(Advice { advice_id: id, ..best })
 }
 
 /// The advice the rule-based advisor with the settings `rules`
@@ -326,5 +360,12 @@ mod tests {
         assert!(late < on_time, "late {late} on time {on_time}");
         let nothing = delivered_score(&ctl, &world, motor, t, trigger.id, &[]).unwrap();
         assert_eq!(nothing, l.no_advice_score);
+
+        // The oracle as the advisor answers with the best candidate, under
+        // the id it is given, and that answer delivered scores the best score.
+        let best = best_advice(&ctl, &world, motor, t, &trigger, 42).unwrap();
+        assert_eq!((describe(&best), best.advice_id, best.trigger_id), (l.best.clone(), 42, trigger.id));
+        let bytes = encode_to_vec(&Message::Advice(best)).unwrap();
+        assert_eq!(delivered_score(&ctl, &world, motor, t, trigger.id, &[(at(10), bytes)]), Some(l.best_score));
     }
 }

@@ -31,7 +31,7 @@ use hybridnav_sim::{
     EpisodeMetrics, EpisodeTracker, OccupancyGrid, Outcome, Point, Pose, Scenario, Summary, World, WorldConfig,
 };
 use serde::Serialize;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -145,6 +145,12 @@ pub struct SimOptions {
     pub trace_every: usize,
     /// Label every trigger with the oracle's counterfactual rollouts.
     pub oracle: Option<OracleOptions>,
+    /// Answer every trigger with the oracle's best candidate
+    /// ([`oracle::best_advice`]), handed to the controller at the next step,
+    /// and drop the services' answers to it: the most that advice can add
+    /// with these triggers, candidates and shield (docs/experiment.md, *The
+    /// oracle as the advisor*). Needs an advised method.
+    pub oracle_advisor: bool,
     /// The virtual MCU's configuration (`decision.enabled` is set by the method).
     pub controller: ControllerConfig,
 }
@@ -177,6 +183,7 @@ impl SimOptions {
             progress: false,
             trace_every: 10,
             oracle: None,
+            oracle_advisor: false,
             controller: ControllerConfig::default(),
         }
     }
@@ -274,6 +281,10 @@ pub struct SimReport {
     pub advice_fallback: u64,
     /// Of which provisional rules answers (anytime advice).
     pub advice_rules: u64,
+    /// Triggers the oracle answered in their stead (`--oracle-advisor`;
+    /// the services' answers to them were received, counted above, and not
+    /// handed to the controller).
+    pub advice_oracle: u64,
     /// Deprecated alias of `advice_received` (it always counted fallbacks too);
     /// kept for one release, see docs/loadgen.md.
     pub llm_calls: u64,
@@ -562,7 +573,15 @@ struct Rig<'o> {
     /// With the oracle: per trigger, every advice the controller received for
     /// it (the step it arrived, its frame), for the model's delivered score.
     deliveries: HashMap<u32, Vec<(u64, Vec<u8>)>>,
+    /// With the oracle as the advisor: its answers on their way (the step
+    /// they reach the controller, their bytes), and the triggers it answered.
+    oracle_answers: VecDeque<(u64, Vec<u8>)>,
+    oracle_answered: HashSet<u32>,
 }
+
+/// Advice ids of the oracle's answers (`--oracle-advisor`): apart from the
+/// worker's and the rollouts'.
+const ORACLE_ADVICE_ID: u32 = 0xffe0_0000;
 
 impl Rig<'_> {
     /// Before a step at `next_us`: waits as latency charging demands, takes in
@@ -572,6 +591,14 @@ impl Rig<'_> {
         s.link.wait_to_advance(next_us, &mut self.g.lat);
         s.link.poll(next_us, &mut self.g.lat);
         for (due, f) in s.link.take_due(next_us) {
+            if self.o.oracle_advisor
+                && advice_in(&mut hybridnav_protocol::Decoder::new(), &f)
+                    .iter()
+                    .any(|a| self.oracle_answered.contains(&a.trigger_id))
+            {
+                // The oracle answered this trigger; the services' answer stays on the Pi.
+                continue;
+            }
             self.ctl.receive(&f);
             if let Some(r) = self.recorder.as_mut() {
                 r.record(Direction::PiToMcu, due.min(next_us), &f)?;
@@ -584,7 +611,25 @@ impl Rig<'_> {
                 }
             }
         }
+        while let Some((at, f)) = self.oracle_answers.front()
+            && *at <= next_us
+        {
+            self.ctl.receive(f);
+            self.oracle_answers.pop_front();
+        }
         Ok(())
+    }
+
+    /// With the oracle as the advisor: its best answer to `t`, sent at
+    /// `now_us` by the step whose motor command is `motor`, queued for the
+    /// next step.
+    fn oracle_answer(&mut self, t: &hybridnav_protocol::Trigger, motor: hybridnav_firmware::MotorCommand, now_us: u64) {
+        let id = ORACLE_ADVICE_ID.wrapping_add(self.oracle_answered.len() as u32);
+        let Some(a) = oracle::best_advice(&self.ctl, &self.world, motor, now_us, t, id) else { return };
+        if let Ok(bytes) = hybridnav_protocol::encode_to_vec(&hybridnav_protocol::Message::Advice(a)) {
+            self.oracle_answers.push_back((oracle::delivery_us(now_us, 10), bytes));
+            self.oracle_answered.insert(t.id);
+        }
     }
 
     /// Sends the controller's frames (through the services, if any) and records them.
@@ -659,6 +704,12 @@ impl Rig<'_> {
                     motor,
                     now_us: next_us,
                 });
+            }
+            if self.o.oracle_advisor
+                && trigger.is_some()
+                && let Some(t) = trigger_in(&frames)
+            {
+                self.oracle_answer(&t, motor, next_us);
             }
             self.send(frames)?;
             let res = self.world.step(motor, 0.01);
@@ -804,6 +855,7 @@ fn report_of(
         advice_llm: stats.llm,
         advice_fallback: stats.fallback,
         advice_rules: stats.rules,
+        advice_oracle: rig.oracle_answered.len() as u64,
         llm_calls: stats.advice,
         fallbacks: stats.fallback,
         triggers: stats.triggers,
@@ -823,6 +875,9 @@ fn report_of(
 pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
     if o.episodes == 0 && o.train_episodes == 0 {
         bail!("nothing to run: --episodes and --train-episodes are both 0");
+    }
+    if o.oracle_advisor && !o.method.llm() {
+        bail!("--oracle-advisor answers triggers, which only the advised methods send");
     }
     let wall = Instant::now();
     let grid = Arc::new(OccupancyGrid::load(&o.map).with_context(|| format!("cannot load map {}", o.map.display()))?);
@@ -859,6 +914,8 @@ pub fn run(o: &SimOptions) -> anyhow::Result<SimRun> {
         g: Gathered::default(),
         forks: Vec::new(),
         deliveries: HashMap::new(),
+        oracle_answers: VecDeque::new(),
+        oracle_answered: HashSet::new(),
     };
     let total = o.train_episodes + o.episodes;
     let bar = progress_bar(o, total);
