@@ -208,6 +208,11 @@ pub struct ExperimentArgs {
     /// (`HIGH_RISK_COOLDOWN_MS`, 500).
     #[arg(long)]
     high_risk_cooldown_ms: Option<u32>,
+    /// How long after an advice the controller measures its outcome (the
+    /// Horizon frame, which labels it and against which the oracle rolls
+    /// out), ms, in every cell. Default: the firmware's (3 000).
+    #[arg(long)]
+    horizon_ms: Option<u16>,
     /// Charge every answer at least this much simulated time, ms, in every
     /// advised cell: the rules' answers (~1 ms through the services) then
     /// land on the same step in every cell, and cells differ only where their
@@ -339,6 +344,9 @@ impl ExperimentArgs {
         }
         if let Some(ms) = self.high_risk_cooldown_ms {
             c.decision.cooldown_ms[Situation::HighRiskAvoidance.index()] = ms;
+        }
+        if let Some(ms) = self.horizon_ms {
+            c.advice.horizon_ms = ms;
         }
         c
     }
@@ -1126,6 +1134,9 @@ fn setup_md(a: &ExperimentArgs) -> String {
             md,
             "High-risk avoidance may fire again {ms} ms after its last trigger (`--high-risk-cooldown-ms`).\n"
         );
+    }
+    if let Some(ms) = a.horizon_ms {
+        let _ = writeln!(md, "Advice outcomes measured over {ms} ms (`--horizon-ms`).\n");
     }
     if a.latency_floor_ms > 0 {
         let _ = writeln!(
