@@ -180,6 +180,11 @@ pub struct ExperimentArgs {
     /// (docs/experiment.md, *The oracle as the advisor*).
     #[arg(long)]
     oracle_advisor: bool,
+    /// With `--oracle-advisor`: the situations the oracle answers
+    /// (comma-separated, as `--situations`); the others keep the cell's
+    /// advisor. Default: all.
+    #[arg(long, value_delimiter = ',', value_parser = parse_situation)]
+    oracle_situations: Vec<Situation>,
     /// Smoke profile: one training and one measured map, a few episodes, Q and Q+LLM, static.
     #[arg(long)]
     quick: bool,
@@ -794,6 +799,7 @@ impl Plan {
             controller: v.controller,
             oracle: (self.a.oracle && v.method.llm()).then(Default::default),
             oracle_advisor: self.a.oracle_advisor && v.method.llm(),
+            oracle_situations: self.a.oracle_situations.clone(),
             progress: true,
             ..self.base_with(
                 map,
@@ -1146,10 +1152,12 @@ fn setup_md(a: &ExperimentArgs) -> String {
         );
     }
     if a.oracle_advisor {
+        let only: Vec<&str> = a.oracle_situations.iter().map(|s| s.name()).collect();
         let _ = writeln!(
             md,
-            "The advised cells' measured triggers answered by the oracle's best candidate, at the next step, \
-             instead of their advisor (`--oracle-advisor`): the most that advice can add.\n"
+            "The advised cells' measured triggers{} answered by the oracle's best candidate, at the next step, \
+             instead of their advisor (`--oracle-advisor`): the most that advice can add.\n",
+            if only.is_empty() { String::new() } else { format!(" in {}", only.join(", ")) }
         );
     }
     md

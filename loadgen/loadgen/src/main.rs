@@ -414,6 +414,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
             .oracle
             .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
         oracle_advisor: a.oracle_advisor,
+        oracle_situations: Vec::new(),
         controller: hybridnav_firmware::ControllerConfig::default(),
     };
     if (a.oracle || a.decisions.is_some()) && !a.method.llm() {

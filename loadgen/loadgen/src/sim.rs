@@ -151,6 +151,9 @@ pub struct SimOptions {
     /// with these triggers, candidates and shield (docs/experiment.md, *The
     /// oracle as the advisor*). Needs an advised method.
     pub oracle_advisor: bool,
+    /// With `oracle_advisor`: the situations the oracle answers (empty: all);
+    /// the others keep the services' answer.
+    pub oracle_situations: Vec<Situation>,
     /// The virtual MCU's configuration (`decision.enabled` is set by the method).
     pub controller: ControllerConfig,
 }
@@ -184,6 +187,7 @@ impl SimOptions {
             trace_every: 10,
             oracle: None,
             oracle_advisor: false,
+            oracle_situations: Vec::new(),
             controller: ControllerConfig::default(),
         }
     }
@@ -706,7 +710,8 @@ impl Rig<'_> {
                 });
             }
             if self.o.oracle_advisor
-                && trigger.is_some()
+                && let Some((_, situation)) = trigger
+                && (self.o.oracle_situations.is_empty() || self.o.oracle_situations.contains(&situation))
                 && let Some(t) = trigger_in(&frames)
             {
                 self.oracle_answer(&t, motor, next_us);
