@@ -161,16 +161,21 @@ pub fn delivered_score(
     rollout(ctl.clone(), world.clone(), motor, now_us, &d, trigger_id).map(|h| score(&h))
 }
 
-/// Every candidate answer to `trigger` rolled out (see the module docs),
-/// with the advice each was handed over as.
-fn rollouts(
-    ctl: &Controller,
-    world: &World,
+/// Where a trigger's rollouts start: the controller right after the step
+/// that sent it, the world before it moved, that step's motor command, its
+/// time.
+#[derive(Clone, Copy)]
+struct At<'a> {
+    ctl: &'a Controller,
+    world: &'a World,
     motor: MotorCommand,
     now_us: u64,
-    trigger: &Trigger,
-    opts: &OracleOptions,
-) -> Option<Vec<(Candidate, Advice)>> {
+}
+
+/// Every candidate answer to `trigger` rolled out from `from` (see the
+/// module docs), with the advice each was handed over as.
+fn rollouts(from: At<'_>, trigger: &Trigger, opts: &OracleOptions) -> Option<Vec<(Candidate, Advice)>> {
+    let At { ctl, world, motor, now_us } = from;
     let rules = LabelRules::default();
     let at = delivery_us(now_us, opts.delay_ms);
     let mut out = Vec::new();
@@ -196,7 +201,8 @@ pub fn label_trigger(
     opts: &OracleOptions,
 ) -> Option<OracleLabel> {
     let none = rollout(ctl.clone(), world.clone(), motor, now_us, &[], trigger.id)?;
-    let out: Vec<Candidate> = rollouts(ctl, world, motor, now_us, trigger, opts)?.into_iter().map(|c| c.0).collect();
+    let from = At { ctl, world, motor, now_us };
+    let out: Vec<Candidate> = rollouts(from, trigger, opts)?.into_iter().map(|c| c.0).collect();
     let best = out.iter().max_by(|a, b| a.score.total_cmp(&b.score))?.clone();
     Some(OracleLabel {
         candidates: out,
@@ -222,7 +228,7 @@ pub fn best_advice(
     trigger: &Trigger,
     id: u32,
 ) -> Option<Advice> {
-    let out = rollouts(ctl, world, motor, now_us, trigger, &OracleOptions::default())?;
+    let out = rollouts(At { ctl, world, motor, now_us }, trigger, &OracleOptions::default())?;
     let (_, best) = out.into_iter().max_by(|a, b| a.0.score.total_cmp(&b.0.score))?;
     Some(Advice { advice_id: id, ..best })
 }
