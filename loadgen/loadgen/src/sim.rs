@@ -595,11 +595,14 @@ impl Rig<'_> {
         s.link.wait_to_advance(next_us, &mut self.g.lat);
         s.link.poll(next_us, &mut self.g.lat);
         for (due, f) in s.link.take_due(next_us) {
-            if self.o.oracle_advisor
-                && advice_in(&mut hybridnav_protocol::Decoder::new(), &f)
-                    .iter()
-                    .any(|a| self.oracle_answered.contains(&a.trigger_id))
-            {
+            // A frame that does not decode carries no advice: the controller
+            // counts it, the oracle has nothing to replay or to stand in for.
+            let advice = if self.o.oracle.is_some() || self.o.oracle_advisor {
+                advice_in(&mut hybridnav_protocol::Decoder::new(), &f)
+            } else {
+                Vec::new()
+            };
+            if advice.iter().any(|a| self.oracle_answered.contains(&a.trigger_id)) {
                 // The oracle answered this trigger; the services' answer stays on the Pi.
                 continue;
             }
@@ -608,18 +611,19 @@ impl Rig<'_> {
                 r.record(Direction::PiToMcu, due.min(next_us), &f)?;
             }
             if self.o.oracle.is_some() {
-                // A frame that does not decode carries no advice: the controller
-                // counts it, the oracle has nothing to replay.
-                for a in advice_in(&mut hybridnav_protocol::Decoder::new(), &f) {
+                for a in advice {
                     self.deliveries.entry(a.trigger_id).or_default().push((next_us, f.clone()));
                 }
             }
         }
-        while let Some((at, f)) = self.oracle_answers.front()
+        while let Some((at, _)) = self.oracle_answers.front()
             && *at <= next_us
         {
-            self.ctl.receive(f);
-            self.oracle_answers.pop_front();
+            let Some((at, f)) = self.oracle_answers.pop_front() else { break };
+            self.ctl.receive(&f);
+            if let Some(r) = self.recorder.as_mut() {
+                r.record(Direction::PiToMcu, at, &f)?;
+            }
         }
         Ok(())
     }
@@ -631,7 +635,8 @@ impl Rig<'_> {
         let id = ORACLE_ADVICE_ID.wrapping_add(self.oracle_answered.len() as u32);
         let Some(a) = oracle::best_advice(&self.ctl, &self.world, motor, now_us, t, id) else { return };
         if let Ok(bytes) = hybridnav_protocol::encode_to_vec(&hybridnav_protocol::Message::Advice(a)) {
-            self.oracle_answers.push_back((oracle::delivery_us(now_us, 10), bytes));
+            let at = oracle::delivery_us(now_us, oracle::OracleOptions::default().delay_ms);
+            self.oracle_answers.push_back((at, bytes));
             self.oracle_answered.insert(t.id);
         }
     }
@@ -697,12 +702,17 @@ impl Rig<'_> {
             self.g.lat.record("controller_step", crate::latency::thread_cpu_time()?.saturating_sub(t0));
             let (motor, trigger, frames) = (out.motor, out.events.trigger, out.frames.to_vec());
             let (applied, refused) = (out.events.advice_applied, out.events.shield_refused);
+            // The trigger itself, decoded only on a step that sent one and
+            // only for the oracle.
+            let sent = trigger
+                .filter(|_| self.o.oracle.is_some() || self.o.oracle_advisor)
+                .and_then(|(_, situation)| Some((trigger_in(&frames)?, situation)));
             // The oracle forks here: the controller after this step, the world
             // before it moves. The rollouts run after the run (`label_forks`),
             // so that they never take the cores from the model while it answers.
-            if let (Some(_), Some(_), Some(t)) = (&self.o.oracle, trigger, trigger_in(&frames)) {
+            if let (Some(_), Some((t, _))) = (&self.o.oracle, &sent) {
                 self.forks.push(Fork {
-                    trigger: t,
+                    trigger: t.clone(),
                     ctl: self.ctl.clone(),
                     world: self.world.clone(),
                     motor,
@@ -710,11 +720,10 @@ impl Rig<'_> {
                 });
             }
             if self.o.oracle_advisor
-                && let Some((_, situation)) = trigger
-                && (self.o.oracle_situations.is_empty() || self.o.oracle_situations.contains(&situation))
-                && let Some(t) = trigger_in(&frames)
+                && let Some((t, situation)) = &sent
+                && (self.o.oracle_situations.is_empty() || self.o.oracle_situations.contains(situation))
             {
-                self.oracle_answer(&t, motor, next_us);
+                self.oracle_answer(t, motor, next_us);
             }
             self.send(frames)?;
             let res = self.world.step(motor, 0.01);
