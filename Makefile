@@ -23,7 +23,7 @@ help:
 	@echo "make experiment     the paper's experiment, full profile (docs/results/; under 2 h on 2 cores)"
 	@echo "make experiment-quick  its smoke profile (a minute)"
 	@echo "make train-dqn      train the firmware's DQN in the simulator (EPISODES=2000)"
-	@echo "make lora           distil oracle-labelled decisions into a LoRA adapter for the model, out/lora/ (LORA_EPISODES=40; docs/lora.md)"
+	@echo "make lora           distil oracle-labelled decisions into a LoRA adapter for the model, out/lora/ (LORA_EPISODES=40, LORA_HORIZON_MS, LORA_OUT; docs/lora.md)"
 	@echo "make flash          flash a NUCLEO-WB55 and show its defmt log (probe-rs; needs the board)"
 	@echo "make pi             cross-build the Pi 5's release binaries (aarch64, Cortex-A76) and the .deb into target/pi/"
 	@echo "make pi-emulated    after make pi: the aarch64 services under qemu-aarch64 replay a capture (~15 min), out/pi-emulated/"
@@ -70,8 +70,11 @@ train-dqn: deps build
 
 # Step 8 of the advice issue: the adapter, out/lora/adapter.gguf (docs/lora.md).
 LORA_EPISODES ?= 40
+# The oracle's horizon, ms (empty: the firmware's 3 000), and the output folder.
+LORA_HORIZON_MS ?=
+LORA_OUT ?= out/lora
 lora: deps model build
-	BIN=$(BIN) LORA_EPISODES=$(LORA_EPISODES) scripts/lora.sh
+	BIN=$(BIN) LORA_EPISODES=$(LORA_EPISODES) LORA_HORIZON_MS=$(LORA_HORIZON_MS) LORA_OUT=$(LORA_OUT) scripts/lora.sh
 
 readme-check:
 	scripts/check-readme-commands.sh

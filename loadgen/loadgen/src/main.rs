@@ -278,6 +278,11 @@ struct SimArgs {
     /// *The oracle as the advisor*). Needs an advised method.
     #[arg(long)]
     oracle_advisor: bool,
+    /// How long after an advice the controller measures its outcome (the
+    /// Horizon frame, and the oracle's rollouts), ms. Default: the firmware's
+    /// (3 000).
+    #[arg(long)]
+    horizon_ms: Option<u16>,
     /// Write one JSON line per trigger here: situation, the rules' / model's /
     /// driven answers, horizon label and, with --oracle, every candidate's score.
     #[arg(long)]
@@ -384,6 +389,15 @@ pub(crate) fn write_jsonl<T: serde::Serialize>(path: &Path, rows: &[T]) -> anyho
     w.flush().with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// The firmware's controller defaults, with `--horizon-ms` where given.
+fn controller_with_horizon(horizon_ms: Option<u16>) -> hybridnav_firmware::ControllerConfig {
+    let mut c = hybridnav_firmware::ControllerConfig::default();
+    if let Some(ms) = horizon_ms {
+        c.advice.horizon_ms = ms;
+    }
+    c
+}
+
 fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
     let (start, goal) = start_goal(&a.map, a.start, a.goal)?;
     let (dir, _keep) = work_dir(a.work_dir.clone())?;
@@ -415,7 +429,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
             .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
         oracle_advisor: a.oracle_advisor,
         oracle_situations: Vec::new(),
-        controller: hybridnav_firmware::ControllerConfig::default(),
+        controller: controller_with_horizon(a.horizon_ms),
     };
     if (a.oracle || a.decisions.is_some()) && !a.method.llm() {
         bail!("--oracle and --decisions follow triggers, which only the -llm methods send");
@@ -597,5 +611,26 @@ fn main() -> anyhow::Result<()> {
                 std::process::exit(1)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sim_args(extra: &[&str]) -> SimArgs {
+        match Cli::try_parse_from([&["loadgen", "sim", "--map", "m.yaml"], extra].concat()) {
+            Ok(Cli { command: Command::Sim(a), .. }) => a,
+            other => panic!("not a sim command: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_sim_measures_advice_over_the_horizon_it_is_given_and_else_the_firmwares() {
+        let default = hybridnav_firmware::ControllerConfig::default().advice.horizon_ms;
+        assert_eq!(controller_with_horizon(sim_args(&[]).horizon_ms).advice.horizon_ms, default);
+        let c = controller_with_horizon(sim_args(&["--horizon-ms", "12000"]).horizon_ms);
+        assert_eq!(c.advice.horizon_ms, 12_000);
+        assert_ne!(default, 12_000, "the test must move the horizon");
     }
 }
