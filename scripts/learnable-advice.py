@@ -33,7 +33,8 @@ With `--test DIR`, the advisors are fitted on all of DECISIONS_DIR and
 tested on DIR's decisions instead (other worlds).
 
 Usage: scripts/learnable-advice.py DECISIONS_DIR [--test DIR] [SITUATION...]
-(default situations: high_risk_avoidance navigation_optimization deadlock_resolution)
+(default situations: high_risk_avoidance navigation_optimization deadlock_resolution;
+also adaptive_speed, adaptive_exploration, q_table_enhancement)
 """
 import collections
 import glob
@@ -67,6 +68,14 @@ def features(r):
         f += [c["margin"]] + [1.0 if c["recent_actions"][-1:] == [a] else 0.0 for a in ACTIONS]
     elif kind == "DeadlockResolution":
         f += [c["progress_mm"], len(set(c["recent_states"]))]
+    elif kind == "AdaptiveSpeed":
+        f += [c["speed"], c["obstacle_density"]]
+    elif kind == "AdaptiveExploration":
+        rewards = c["recent_rewards"] or [0.0]
+        half = len(rewards) // 2
+        f += [c["epsilon"], sum(rewards) / len(rewards), sum(rewards[half:]) - sum(rewards[:half])]
+    elif kind == "QTableEnhancement":
+        f += [len(c["low_q"]), min((e["q"] for e in c["low_q"]), default=0.0)]
     return f
 
 
