@@ -96,13 +96,18 @@ def read(directory):
             for line in fh:
                 try:
                     r = json.loads(line)
-                except json.JSONDecodeError:
+                    if not (r.get("oracle") and r.get("trigger")):
+                        continue
+                    features(r)  # a trigger of another shape is dropped here, counted
+                    scores = {c["advice"]: float(c["score"]) for c in r["oracle"]["candidates"]}
+                    if not scores or r["oracle"]["best"] not in scores:
+                        raise ValueError("no candidates, or a best that is not one")
+                except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
                     skipped += 1
                     continue
-                if r.get("oracle") and r.get("trigger"):
-                    by_situation[r["situation"]].append((world, scenario, r))
+                by_situation[r["situation"]].append((world, scenario, r))
     if skipped:
-        print(f"learnable-advice: {skipped} malformed lines skipped", file=sys.stderr)
+        print(f"learnable-advice: {skipped} malformed lines or records skipped", file=sys.stderr)
     return by_situation
 
 

@@ -339,7 +339,7 @@ impl ExperimentArgs {
     /// The controller of every cell: the firmware's defaults, asking for help
     /// only in `--situations`.
     fn controller(&self) -> ControllerConfig {
-        let mut c = ControllerConfig::default();
+        let mut c = crate::sim::controller_with_horizon(self.horizon_ms);
         c.decision.situation_enabled = [false; Situation::ALL.len()];
         for s in self.enabled_situations() {
             c.decision.situation_enabled[s.index()] = true;
@@ -349,9 +349,6 @@ impl ExperimentArgs {
         }
         if let Some(ms) = self.high_risk_cooldown_ms {
             c.decision.cooldown_ms[Situation::HighRiskAvoidance.index()] = ms;
-        }
-        if let Some(ms) = self.horizon_ms {
-            c.advice.horizon_ms = ms;
         }
         c
     }
@@ -1499,6 +1496,18 @@ mod tests {
             args(&["--calibration-rule", "leave-one-map-out"]).calibration_rule,
             crate::calibrate::Rule::LeaveOneMapOut
         );
+    }
+
+    /// `--horizon-ms` reaches every cell's controller, with the situations
+    /// and the other overrides kept; without it the firmware's horizon.
+    #[test]
+    fn every_cell_measures_advice_over_the_horizon_it_is_given() {
+        let default = ControllerConfig::default().advice.horizon_ms;
+        assert_eq!(args(&[]).controller().advice.horizon_ms, default);
+        let c = args(&["--horizon-ms", "6000", "--high-risk-cooldown-ms", "700"]).controller();
+        assert_eq!(c.advice.horizon_ms, 6_000);
+        assert_ne!(default, 6_000, "the test must move the horizon");
+        assert_eq!(c.decision.cooldown_ms[Situation::HighRiskAvoidance.index()], 700);
     }
 
     #[test]

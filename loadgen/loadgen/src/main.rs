@@ -389,15 +389,6 @@ pub(crate) fn write_jsonl<T: serde::Serialize>(path: &Path, rows: &[T]) -> anyho
     w.flush().with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// The firmware's controller defaults, with `--horizon-ms` where given.
-fn controller_with_horizon(horizon_ms: Option<u16>) -> hybridnav_firmware::ControllerConfig {
-    let mut c = hybridnav_firmware::ControllerConfig::default();
-    if let Some(ms) = horizon_ms {
-        c.advice.horizon_ms = ms;
-    }
-    c
-}
-
 fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
     let (start, goal) = start_goal(&a.map, a.start, a.goal)?;
     let (dir, _keep) = work_dir(a.work_dir.clone())?;
@@ -429,7 +420,7 @@ fn cmd_sim(a: SimArgs) -> anyhow::Result<()> {
             .then_some(oracle::OracleOptions { delay_ms: a.oracle_delay_ms, tolerance: a.oracle_tolerance }),
         oracle_advisor: a.oracle_advisor,
         oracle_situations: Vec::new(),
-        controller: controller_with_horizon(a.horizon_ms),
+        controller: sim::controller_with_horizon(a.horizon_ms),
     };
     if (a.oracle || a.decisions.is_some()) && !a.method.llm() {
         bail!("--oracle and --decisions follow triggers, which only the -llm methods send");
@@ -628,8 +619,8 @@ mod tests {
     #[test]
     fn the_sim_measures_advice_over_the_horizon_it_is_given_and_else_the_firmwares() {
         let default = hybridnav_firmware::ControllerConfig::default().advice.horizon_ms;
-        assert_eq!(controller_with_horizon(sim_args(&[]).horizon_ms).advice.horizon_ms, default);
-        let c = controller_with_horizon(sim_args(&["--horizon-ms", "12000"]).horizon_ms);
+        assert_eq!(sim::controller_with_horizon(sim_args(&[]).horizon_ms).advice.horizon_ms, default);
+        let c = sim::controller_with_horizon(sim_args(&["--horizon-ms", "12000"]).horizon_ms);
         assert_eq!(c.advice.horizon_ms, 12_000);
         assert_ne!(default, 12_000, "the test must move the horizon");
     }

@@ -158,6 +158,16 @@ pub struct SimOptions {
     pub controller: ControllerConfig,
 }
 
+/// The firmware's controller defaults, advice measured over `horizon_ms`
+/// where given (`--horizon-ms` on `loadgen sim` and `loadgen experiment`).
+pub fn controller_with_horizon(horizon_ms: Option<u16>) -> ControllerConfig {
+    let mut c = ControllerConfig::default();
+    if let Some(ms) = horizon_ms {
+        c.advice.horizon_ms = ms;
+    }
+    c
+}
+
 impl SimOptions {
     /// A static plain-Q run of 10 episodes on `map`, everything else at its
     /// command-line default; callers change what they need.
